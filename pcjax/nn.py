@@ -1,0 +1,107 @@
+"""Neural-network primitives as pure functions, with torch semantics.
+
+Layouts: activations NHWC (or NC), convolution kernels HWIO, linear weights (in, out).
+Each layer with parameters is an `init(key, ...) -> (params, state)` and an
+`apply(params, state, x, *, train, axis_name=None) -> (y, new_state)` pair.
+"""
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+BN_EPS = 1e-5
+BN_MOMENTUM = 0.1
+
+
+def conv2d_init(key, in_channels: int, out_channels: int, kernel_size: int):
+    """Bias-free conv with the ResNet initialisation N(0, sqrt(2 / (k*k*out))). Returns (params, state)."""
+    std = math.sqrt(2.0 / (kernel_size * kernel_size * out_channels))
+    weight = std * jax.random.normal(key, (kernel_size, kernel_size, in_channels, out_channels), jnp.float32)
+    return {"weight": weight}, {}
+
+
+def conv2d(x, weight, *, stride: int = 1, padding: int = 0):
+    """x: (N, H, W, C_in), weight: (kH, kW, C_in, C_out) -> (N, H', W', C_out); zero padding on each side as torch."""
+    return jax.lax.conv_general_dilated(
+        x,
+        weight.astype(x.dtype),
+        window_strides=(stride, stride),
+        padding=((padding, padding), (padding, padding)),
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+    )
+
+
+def batch_norm_init(num_features: int):
+    """BatchNorm with weight 1, bias 0, running mean 0, running variance 1. Returns (params, state)."""
+    params = {"weight": jnp.ones((num_features,), jnp.float32), "bias": jnp.zeros((num_features,), jnp.float32)}
+    state = {
+        "running_mean": jnp.zeros((num_features,), jnp.float32),
+        "running_var": jnp.ones((num_features,), jnp.float32),
+        "num_batches_tracked": jnp.zeros((), jnp.int32),
+    }
+    return params, state
+
+
+def _global_mean(x, axes, axis_name):
+    """Mean over `axes` of x, averaged across pmap devices when axis_name is set (equal per-device sizes)."""
+    mean = jnp.mean(x, axis=axes)
+    return mean if axis_name is None else jax.lax.pmean(mean, axis_name)
+
+
+def batch_norm(params, state, x, *, train: bool, axis_name=None, momentum: float = BN_MOMENTUM, eps: float = BN_EPS):
+    """torch BatchNorm1d/2d on the last axis of x: (N, C) or (N, H, W, C) -> same shape, new_state.
+
+    Train mode normalises with the biased batch variance and updates the running variance with the unbiased one;
+    with `axis_name` the statistics are those of the global batch across pmap devices. Statistics in float32.
+    """
+    weight, bias = params["weight"], params["bias"]
+    if not train:
+        mean, var = state["running_mean"], state["running_var"]
+        new_state = state
+    else:
+        axes = tuple(range(x.ndim - 1))
+        xf = x.astype(jnp.float32)
+        mean = _global_mean(xf, axes, axis_name)
+        var = _global_mean(jnp.square(xf - mean), axes, axis_name)
+        count = math.prod(x.shape[:-1]) * (1 if axis_name is None else jax.lax.psum(1, axis_name))
+        unbiased = var * (count / max(count - 1, 1))
+        new_state = {
+            "running_mean": (1 - momentum) * state["running_mean"] + momentum * jax.lax.stop_gradient(mean),
+            "running_var": (1 - momentum) * state["running_var"] + momentum * jax.lax.stop_gradient(unbiased),
+            "num_batches_tracked": state["num_batches_tracked"] + 1,
+        }
+    scale = weight * jax.lax.rsqrt(var + eps)
+    shift = bias - mean * scale
+    return (x * scale.astype(x.dtype) + shift.astype(x.dtype)), new_state
+
+
+def linear_init(key, in_features: int, out_features: int):
+    """Linear layer with torch's default initialisation U(-1/sqrt(in), 1/sqrt(in)). Returns (params, state)."""
+    wkey, bkey = jax.random.split(key)
+    bound = 1.0 / math.sqrt(in_features)
+    params = {
+        "weight": jax.random.uniform(wkey, (in_features, out_features), jnp.float32, -bound, bound),
+        "bias": jax.random.uniform(bkey, (out_features,), jnp.float32, -bound, bound),
+    }
+    return params, {}
+
+
+def linear(params, x):
+    """x: (N, in_features) -> (N, out_features)."""
+    return x @ params["weight"].astype(x.dtype) + params["bias"].astype(x.dtype)
+
+
+def relu(x):
+    return jnp.maximum(x, 0)
+
+
+def max_pool_3x3_s2(x):
+    """torch MaxPool2d(3, stride=2, padding=1) on NHWC: padding never wins the max."""
+    init = jnp.array(-jnp.inf, x.dtype)
+    return jax.lax.reduce_window(x, init, jax.lax.max, (1, 3, 3, 1), (1, 2, 2, 1), ((0, 0), (1, 1), (1, 1), (0, 0)))
+
+
+def global_avg_pool(x):
+    """(N, H, W, C) -> (N, C), as torch AdaptiveAvgPool2d(1) + flatten."""
+    return jnp.mean(x, axis=(1, 2))
