@@ -14,7 +14,19 @@ _FUNCTIONS = {
     "encode_bins": "pose",
     "decode_bins": "pose",
 }
-_MODULES = ("nn", "resnet", "head", "model", "geometry", "pose", "losses", "metrics", "data", "train_step", "checkpoint", "mcap_io")
+_MODULES = (
+    "nn",
+    "resnet",
+    "head",
+    "model",
+    "geometry",
+    "pose",
+    "losses",
+    "metrics",
+    "data",
+    "train_step",
+    "checkpoint",
+)
 
 __all__ = [*_FUNCTIONS, *_MODULES]
 
