@@ -5,6 +5,9 @@ the reference CSV files (``COLUMNS``). Strings are numpy ``str`` arrays, flags a
 int64, angles (degrees), boxes (pixels) and distances float64. Boxes are (left, upper,
 right, lower) with right/lower exclusive: the crop is ``image[upper:lower, left:right]``.
 ``im_path`` is relative to the dataset root.
+
+read_table / write_table move tables to and from CSV; select applies the reference's training and
+evaluation filters (plus zero-shot / few-shot helpers); validate_images checks images and boxes.
 """
 
 import csv
@@ -36,8 +39,9 @@ COLUMNS = (
     "im_path",
 )
 
-STRING_COLUMNS = ("source", "set", "cls_name", "im_name", "im_path")
-INT_COLUMNS = ("object", "cad_index", "truncated", "occluded", "difficult", "has_keypoints")
+# cad_index is text: Pascal3D+ and ObjectNet3D store a CAD model number, Pix3D a model path.
+STRING_COLUMNS = ("source", "set", "cls_name", "im_name", "cad_index", "im_path")
+INT_COLUMNS = ("object", "truncated", "occluded", "difficult", "has_keypoints")
 FLOAT_COLUMNS = ("azimuth", "elevation", "inplane_rotation", "left", "upper", "right", "lower", "distance")
 ANGLE_COLUMNS = ("azimuth", "elevation", "inplane_rotation")
 BOX_COLUMNS = ("left", "upper", "right", "lower")
@@ -47,9 +51,8 @@ BOX_COLUMNS = ("left", "upper", "right", "lower")
 ANGLE_RANGES = {"azimuth": (-360.0, 360.0), "elevation": (-90.0, 90.0), "inplane_rotation": (-180.0, 180.0)}
 _RANGE_TOLERANCE = 1e-6
 
-# Columns where an empty cell is allowed (the reference's tables leave them blank for some datasets).
+# Columns where an empty cell is allowed (read as NaN: the camera distance is unknown for some objects).
 _OPTIONAL_FLOAT_COLUMNS = ("distance",)
-_OPTIONAL_INT_DEFAULT = {"cad_index": -1, "object": -1}
 _BOOL_WORDS = {"true": 1, "false": 0}
 
 
@@ -97,8 +100,6 @@ def _parse_float(text: str, path, row: int, column: str) -> float:
 
 def _parse_int(text: str, path, row: int, column: str) -> int:
     word = text.strip()
-    if word == "" and column in _OPTIONAL_INT_DEFAULT:
-        return _OPTIONAL_INT_DEFAULT[column]
     if word.lower() in _BOOL_WORDS:
         return _BOOL_WORDS[word.lower()]
     try:
@@ -221,3 +222,223 @@ def _format_column(name: str, values):
     if name in INT_COLUMNS:
         return [str(int(v)) for v in values]
     return ["" if math.isnan(v) else repr(float(v)) for v in values]
+
+
+# ----------------------------------------------------------------------------------------------
+# Selections (the reference's PoseContrast dataset filters)
+
+PASCAL3D_CLASSES = (
+    "aeroplane",
+    "bicycle",
+    "boat",
+    "bottle",
+    "bus",
+    "car",
+    "chair",
+    "diningtable",
+    "motorbike",
+    "sofa",
+    "train",
+    "tvmonitor",
+)
+
+# The 20 ObjectNet3D classes kept out of zero-shot training and evaluated as "novel".
+OBJECTNET3D_NOVEL_CLASSES = (
+    "bed",
+    "bookshelf",
+    "calculator",
+    "cellphone",
+    "computer",
+    "door",
+    "filing_cabinet",
+    "guitar",
+    "iron",
+    "knife",
+    "microwave",
+    "pen",
+    "pot",
+    "rifle",
+    "shoe",
+    "slipper",
+    "stove",
+    "toilet",
+    "tub",
+    "wheelchair",
+)
+
+# Pix3D is test only (models trained on Pascal3D+); the reference's evaluation order.
+PIX3D_CLASSES = ("tool", "misc", "bookcase", "wardrobe", "desk", "bed", "table", "sofa", "chair")
+
+OBJECTNET3D_SOURCE = "object3d"
+SPLITS = ("train", "val", "all")
+
+
+def wrap_object3d_azimuth(table):
+    """Table with ObjectNet3D rows (source "object3d") mapped to azimuth (360 + a) mod 360, degrees.
+
+    ObjectNet3D stores azimuths in (-360, 360); the reference aligns them with Pascal3D+'s [0, 360).
+    Other rows are unchanged.
+    """
+    rows = table["source"] == OBJECTNET3D_SOURCE
+    if not rows.any():
+        return table
+    azimuth = table["azimuth"].copy()
+    azimuth[rows] = np.mod(360.0 + azimuth[rows], 360.0)
+    return {**table, "azimuth": azimuth}
+
+
+def select(table, *, split="train", classes=None, exclude=None, shot=None, seed=0):
+    """Rows the reference trains or evaluates on, in table order (k-shot: by class, then table order).
+
+    Always: drop difficult == 1 and elevation == 90, wrap ObjectNet3D azimuths (`wrap_object3d_azimuth`).
+    split: "train" -> set == "train"; "val" -> set == "val" and not truncated, not occluded, with
+    keypoints (the reference applies these evaluation filters to every dataset); "all" -> no set filter.
+    classes / exclude: keep only / drop these cls_name values.
+    shot: keep `shot` rows per remaining class, drawn without replacement by np.random.default_rng(seed)
+    (classes in sorted order); raises ValueError when a class has fewer rows.
+    """
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    keep = (table["difficult"] != 1) & (table["elevation"] != 90.0)
+    if split == "train":
+        keep &= table["set"] == "train"
+    elif split == "val":
+        keep &= (table["set"] == "val") & (table["truncated"] == 0) & (table["occluded"] == 0)
+        keep &= table["has_keypoints"] == 1
+    if classes is not None:
+        keep &= np.isin(table["cls_name"], list(classes))
+    if exclude is not None:
+        keep &= ~np.isin(table["cls_name"], list(exclude))
+    indices = np.flatnonzero(keep)
+    if shot is not None:
+        indices = _sample_per_class(table["cls_name"], indices, shot, seed)
+    return wrap_object3d_azimuth(rows_take(table, indices))
+
+
+def _sample_per_class(cls_names, indices, shot: int, seed: int):
+    if shot < 1:
+        raise ValueError(f"shot must be >= 1, got {shot}")
+    rng = np.random.default_rng(seed)
+    chosen = []
+    for name in np.unique(cls_names[indices]):
+        rows = indices[cls_names[indices] == name]
+        if len(rows) < shot:
+            raise ValueError(f"class {name!r} has {len(rows)} selectable rows, fewer than shot={shot}")
+        chosen.append(np.sort(rng.choice(rows, size=shot, replace=False)))
+    return np.concatenate(chosen) if chosen else indices[:0]
+
+
+def objectnet3d_base_classes(table):
+    """Sorted ObjectNet3D classes of `table` that are not novel (the 80 zero-shot training classes)."""
+    return tuple(name for name in np.unique(table["cls_name"]) if name not in OBJECTNET3D_NOVEL_CLASSES)
+
+
+def zero_shot_train(table):
+    """ObjectNet3D zero-shot training rows: the train split without the novel classes."""
+    return select(table, split="train", exclude=OBJECTNET3D_NOVEL_CLASSES)
+
+
+def zero_shot_eval(table):
+    """ObjectNet3D zero-shot evaluation rows: the val split of the novel classes only."""
+    return select(table, split="val", classes=OBJECTNET3D_NOVEL_CLASSES)
+
+
+def few_shot_train(table, shot: int = 10, seed: int = 0):
+    """ObjectNet3D few-shot fine-tuning rows: `shot` train rows of every class (base and novel), seeded."""
+    return select(table, split="train", shot=shot, seed=seed)
+
+
+def evaluation_classes(dataset: str, table=None):
+    """Class order of the reference's per-class evaluation for "pascal3d", "objectnet3d" or "pix3d".
+
+    ObjectNet3D: the base classes of `table` (sorted), then the 20 novel ones (needs `table`).
+    """
+    if dataset == "pascal3d":
+        return PASCAL3D_CLASSES
+    if dataset == "pix3d":
+        return PIX3D_CLASSES
+    if dataset == "objectnet3d":
+        if table is None:
+            raise ValueError("evaluation_classes('objectnet3d') needs the table to list its base classes")
+        return objectnet3d_base_classes(table) + OBJECTNET3D_NOVEL_CLASSES
+    raise ValueError(f"unknown dataset {dataset!r}; expected pascal3d, objectnet3d or pix3d")
+
+
+# ----------------------------------------------------------------------------------------------
+# Image checks (open the files: kept out of read_table so reading stays fast)
+
+_SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+_STANDALONE_MARKERS = frozenset(range(0xD0, 0xD8)) | {0x01, 0xD8}
+
+
+def _jpeg_size(handle):
+    handle.seek(2)
+    while True:
+        byte = handle.read(1)
+        while byte and byte != b"\xff":
+            byte = handle.read(1)
+        while byte == b"\xff":
+            byte = handle.read(1)
+        if not byte:
+            return None
+        marker = byte[0]
+        if marker in _STANDALONE_MARKERS:
+            continue
+        length_bytes = handle.read(2)
+        if len(length_bytes) < 2:
+            return None
+        length = int.from_bytes(length_bytes, "big")
+        if marker in _SOF_MARKERS:
+            header = handle.read(5)
+            if len(header) < 5:
+                return None
+            return int.from_bytes(header[1:3], "big"), int.from_bytes(header[3:5], "big")
+        handle.seek(length - 2, os.SEEK_CUR)
+
+
+def image_size(path):
+    """(height, width) in pixels as stored (no EXIF rotation, like PIL's Image.open) or None if unreadable.
+
+    JPEG and PNG sizes come from the file header; other formats are decoded with cv2.
+    """
+    try:
+        with open(path, "rb") as handle:
+            head = handle.read(24)
+            if head[:2] == b"\xff\xd8":
+                return _jpeg_size(handle)
+            if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
+                return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big")
+    except OSError:
+        return None
+    import cv2
+
+    image = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
+    return None if image is None else image.shape[:2]
+
+
+def validate_images(table, root, path="<table>"):
+    """Problems with the images of `table` under `root`: list of messages, empty when all is well.
+
+    Reports rows whose image is missing or unreadable and rows whose box is not inside the image
+    (left, upper >= 0; right <= width; lower <= height). Reads only image headers; each image once.
+    Messages name `path` and the row (1-based data row, CSV line = row + 1).
+    """
+    problems = []
+    sizes = {}
+    boxes = boxes_of(table)
+    for index, im_path in enumerate(table["im_path"]):
+        if im_path not in sizes:
+            sizes[im_path] = image_size(os.path.join(root, im_path))
+        size = sizes[im_path]
+        where = _where(path, index + 1)
+        if size is None:
+            problems.append(f"{where}: image {os.path.join(root, im_path)!r} is missing or unreadable")
+            continue
+        height, width = size
+        left, upper, right, lower = boxes[index]
+        if left < 0 or upper < 0 or right > width or lower > height:
+            problems.append(
+                f"{where}: box ({left:g}, {upper:g}, {right:g}, {lower:g}) outside image {im_path!r} "
+                f"of width {width} and height {height}"
+            )
+    return problems
