@@ -151,10 +151,11 @@ def parse_rows(records, path="<table>"):
         _check_row(values, path, row)
         for name in COLUMNS:
             columns[name].append(values[name])
-    return _as_arrays(columns)
+    return from_columns(columns)
 
 
-def _as_arrays(columns: dict):
+def from_columns(columns: dict):
+    """Table from {column: list of values} with every name of COLUMNS, cast to the table's dtypes."""
     table = {}
     for name in COLUMNS:
         if name in STRING_COLUMNS:
@@ -426,7 +427,7 @@ def validate_images(table, root, path="<table>"):
     problems = []
     sizes = {}
     boxes = boxes_of(table)
-    for index, im_path in enumerate(table["im_path"]):
+    for index, im_path in enumerate(table["im_path"].tolist()):
         if im_path not in sizes:
             sizes[im_path] = image_size(os.path.join(root, im_path))
         size = sizes[im_path]

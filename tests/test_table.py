@@ -1,0 +1,335 @@
+"""Annotation tables: CSV round trip, every validation error, the reference's selections, image checks."""
+
+import csv
+import os
+
+import cv2
+import numpy as np
+import pytest
+
+from pcjax.data import table as tables
+
+
+def random_table(rng, n, *, classes=("car", "chair", "bed"), sets=("train", "val"), source="pascal"):
+    """Valid table of n rows with random values (floats with many digits, to test exact round trips)."""
+    left = rng.uniform(0, 100, n)
+    upper = rng.uniform(0, 100, n)
+    return {
+        "source": np.array([source] * n),
+        "set": rng.choice(np.array(sets), n),
+        "cls_name": rng.choice(np.array(classes), n),
+        "im_name": np.array([f"im_{i:04d}" for i in range(n)]),
+        "object": rng.integers(0, 5, n),
+        "cad_index": np.array([str(v) for v in rng.integers(1, 10, n)]),
+        "truncated": rng.integers(0, 2, n),
+        "occluded": rng.integers(0, 2, n),
+        "difficult": rng.integers(0, 2, n),
+        "azimuth": rng.uniform(0, 360, n),
+        "elevation": rng.uniform(-90, 90, n),
+        "inplane_rotation": rng.uniform(-180, 180, n),
+        "left": left,
+        "upper": upper,
+        "right": left + rng.uniform(1, 50, n),
+        "lower": upper + rng.uniform(1, 50, n),
+        "has_keypoints": rng.integers(0, 2, n),
+        "distance": rng.uniform(1, 10, n),
+        "im_path": np.array([f"Images/dir/im_{i:04d}.jpg" for i in range(n)]),
+    }
+
+
+def write_csv(path, header, rows):
+    with open(path, "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(header)
+        writer.writerows(rows)
+
+
+def valid_record(**changes):
+    record = {
+        "source": "pascal",
+        "set": "val",
+        "cls_name": "car",
+        "im_name": "2008_000001",
+        "object": "0",
+        "cad_index": "3",
+        "truncated": "0",
+        "occluded": "0",
+        "difficult": "0",
+        "azimuth": "30.5",
+        "elevation": "10",
+        "inplane_rotation": "-5",
+        "left": "10",
+        "upper": "20",
+        "right": "50",
+        "lower": "60",
+        "has_keypoints": "1",
+        "distance": "4.2",
+        "im_path": "Images/car_pascal/2008_000001.jpg",
+    }
+    record.update(changes)
+    return record
+
+
+def test_write_read_round_trip_is_exact(tmp_path):
+    rng = np.random.default_rng(1)
+    table = random_table(rng, 40)
+    path = tmp_path / "t.csv"
+    tables.write_table(path, table)
+    back = tables.read_table(path)
+    assert set(back) == set(tables.COLUMNS)
+    for name in tables.COLUMNS:
+        assert back[name].dtype.kind == {"U": "U", "i": "i", "f": "f"}[table[name].dtype.kind], name
+        np.testing.assert_array_equal(back[name], table[name], err_msg=name)
+    with open(path) as handle:
+        assert handle.readline().strip().split(",") == list(tables.COLUMNS)
+
+
+def test_accessors_and_rows_take():
+    rng = np.random.default_rng(2)
+    table = random_table(rng, 10)
+    angles, boxes = tables.angles_of(table), tables.boxes_of(table)
+    assert angles.shape == (10, 3) and boxes.shape == (10, 4)
+    np.testing.assert_array_equal(angles[:, 1], table["elevation"])
+    np.testing.assert_array_equal(boxes[:, 2], table["right"])
+    sub = tables.rows_take(table, [7, 2])
+    assert tables.num_rows(sub) == 2
+    np.testing.assert_array_equal(tables.angles_of(sub), angles[[7, 2]])
+    assert list(sub["im_name"]) == ["im_0007", "im_0002"]
+
+
+def test_write_is_atomic_and_leaves_no_temp_file(tmp_path):
+    rng = np.random.default_rng(3)
+    path = tmp_path / "t.csv"
+    tables.write_table(path, random_table(rng, 5))
+    before = path.read_bytes()
+    broken = random_table(rng, 5)
+    broken["azimuth"] = broken["azimuth"][:3]
+    with pytest.raises(tables.TableError, match="azimuth"):
+        tables.write_table(path, broken)
+    missing = random_table(rng, 5)
+    del missing["distance"]
+    with pytest.raises(tables.TableError, match="distance"):
+        tables.write_table(path, missing)
+    assert path.read_bytes() == before
+    assert os.listdir(tmp_path) == ["t.csv"]
+
+
+def test_reads_reference_style_cells(tmp_path):
+    """Pix3D's reference CSV writes flags as True/False and model paths as cad_index; blank distance is NaN."""
+    path = tmp_path / "pix3d.csv"
+    record = valid_record(truncated="True", occluded="False", cad_index="model/bed/IKEA_MALM_2/model.obj", distance="")
+    write_csv(path, ["extra", *tables.COLUMNS], [["x", *(record[c] for c in tables.COLUMNS)]])
+    table = tables.read_table(path)
+    assert table["truncated"][0] == 1 and table["occluded"][0] == 0
+    assert table["cad_index"][0] == "model/bed/IKEA_MALM_2/model.obj"
+    assert np.isnan(table["distance"][0])
+
+
+BAD_CELLS = [
+    ({"azimuth": "north"}, "'azimuth' is not a number"),
+    ({"elevation": ""}, "'elevation' is not a number"),
+    ({"inplane_rotation": "nan"}, "'inplane_rotation' is not finite"),
+    ({"left": "1O"}, "'left' is not a number"),
+    ({"lower": "abc"}, "'lower' is not a number"),
+    ({"truncated": "maybe"}, "'truncated' is not an integer"),
+    ({"difficult": "0.5"}, "'difficult' is not an integer"),
+    ({"right": "10"}, r"right \(10.0\) <= left \(10.0\)"),
+    ({"right": "5"}, r"right \(5.0\) <= left"),
+    ({"lower": "19"}, r"lower \(19.0\) <= upper \(20.0\)"),
+    ({"azimuth": "361"}, "azimuth = 361.0 outside"),
+    ({"azimuth": "-400"}, "azimuth = -400.0 outside"),
+    ({"elevation": "90.5"}, "elevation = 90.5 outside"),
+    ({"elevation": "-91"}, "elevation = -91.0 outside"),
+    ({"inplane_rotation": "181"}, "inplane_rotation = 181.0 outside"),
+    ({"im_path": "/data/Images/a.jpg"}, "must be relative"),
+    ({"im_path": "C:/data/a.jpg"}, "must be relative"),
+    ({"im_path": "Images/../../etc/passwd"}, "escapes the dataset root"),
+    ({"im_path": "..\\secret.jpg"}, "escapes the dataset root"),
+    ({"im_path": ""}, "empty im_path"),
+]
+
+
+@pytest.mark.parametrize(("changes", "message"), BAD_CELLS)
+def test_bad_cells_name_file_row_and_line(tmp_path, changes, message):
+    path = tmp_path / "bad.csv"
+    rows = [[valid_record()[c] for c in tables.COLUMNS] for _ in range(3)]
+    rows.append([valid_record(**changes)[c] for c in tables.COLUMNS])
+    write_csv(path, tables.COLUMNS, rows)
+    with pytest.raises(tables.TableError, match=message) as info:
+        tables.read_table(path)
+    assert f"{path}: row 4 (line 5)" in str(info.value)
+
+
+def test_short_row_names_the_missing_value(tmp_path):
+    path = tmp_path / "short.csv"
+    write_csv(path, tables.COLUMNS, [[valid_record()[c] for c in tables.COLUMNS], ["pascal", "val"]])
+    with pytest.raises(tables.TableError, match=r"row 2 \(line 3\): missing value for column 'cls_name'"):
+        tables.read_table(path)
+
+
+def test_missing_columns_name_the_file_and_the_columns(tmp_path):
+    path = tmp_path / "cols.csv"
+    header = [c for c in tables.COLUMNS if c not in ("azimuth", "im_path")]
+    write_csv(path, header, [[valid_record()[c] for c in header]])
+    with pytest.raises(
+        tables.TableError, match=r"cols.csv: line 1 \(header\): missing columns \['azimuth', 'im_path'\]"
+    ):
+        tables.read_table(path)
+
+
+def test_missing_file_and_missing_root(tmp_path):
+    with pytest.raises(tables.TableError, match="nope.csv: cannot open"):
+        tables.read_table(tmp_path / "nope.csv")
+    path = tmp_path / "ok.csv"
+    write_csv(path, tables.COLUMNS, [[valid_record()[c] for c in tables.COLUMNS]])
+    assert tables.num_rows(tables.read_table(path, root=tmp_path)) == 1
+    with pytest.raises(tables.TableError, match="is not a folder"):
+        tables.read_table(path, root=tmp_path / "absent")
+
+
+# ----------------------------------------------------------------------------------------------
+# Selections, against a plain per-row reading of the reference's filters
+
+
+def reference_rows(table, split, classes=None, exclude=None):
+    """Row indices the reference's dataset keeps, one row at a time."""
+    keep = []
+    for i in range(tables.num_rows(table)):
+        if table["elevation"][i] == 90 or table["difficult"][i] != 0:
+            continue
+        if split == "train" and table["set"][i] != "train":
+            continue
+        if split == "val" and not (
+            table["set"][i] == "val"
+            and table["truncated"][i] == 0
+            and table["occluded"][i] == 0
+            and table["has_keypoints"][i] == 1
+        ):
+            continue
+        if classes is not None and table["cls_name"][i] not in classes:
+            continue
+        if exclude is not None and table["cls_name"][i] in exclude:
+            continue
+        keep.append(i)
+    return keep
+
+
+@pytest.mark.parametrize("split", ["train", "val", "all"])
+def test_select_matches_reference_filters(split):
+    rng = np.random.default_rng(4)
+    table = random_table(rng, 1500)
+    table["elevation"][rng.choice(1500, 150, replace=False)] = 90.0
+    for kwargs in ({}, {"classes": ["car", "bed"]}, {"exclude": ["chair"]}):
+        chosen = tables.select(table, split=split, **kwargs)
+        expected = reference_rows(table, split, **kwargs)
+        assert len(expected) > 10
+        np.testing.assert_array_equal(chosen["im_name"], table["im_name"][expected])
+    selected = tables.select(table, split=split)
+    assert (selected["difficult"] == 0).all() and (selected["elevation"] != 90).all()
+
+
+def test_select_rejects_unknown_split():
+    with pytest.raises(ValueError, match="split"):
+        tables.select(random_table(np.random.default_rng(0), 3), split="test")
+
+
+def test_objectnet3d_azimuth_is_wrapped_only_for_object3d_rows():
+    rng = np.random.default_rng(5)
+    table = random_table(rng, 50, source="object3d")
+    table["difficult"][:] = 0
+    table["elevation"] = rng.uniform(-80, 80, 50)
+    table["azimuth"] = rng.uniform(-180, 180, 50)
+    table["source"][:10] = "pascal"
+    chosen = tables.select(table, split="all")
+    expected = np.where(np.arange(50) < 10, table["azimuth"], (360.0 + table["azimuth"]) % 360.0)
+    np.testing.assert_allclose(chosen["azimuth"], expected, rtol=0, atol=1e-12)
+    assert (chosen["azimuth"][10:] >= 0).all() and (chosen["azimuth"][10:] < 360).all()
+
+
+def test_k_shot_is_deterministic_per_class_and_seed():
+    rng = np.random.default_rng(6)
+    table = random_table(rng, 400, classes=("car", "chair", "bed", "pen"))
+    first = tables.select(table, split="train", shot=5, seed=11)
+    again = tables.select(table, split="train", shot=5, seed=11)
+    other = tables.select(table, split="train", shot=5, seed=12)
+    np.testing.assert_array_equal(first["im_name"], again["im_name"])
+    assert list(first["im_name"]) != list(other["im_name"])
+    names, counts = np.unique(first["cls_name"], return_counts=True)
+    assert list(names) == ["bed", "car", "chair", "pen"] and (counts == 5).all()
+    pool = set(table["im_name"][reference_rows(table, "train")])
+    assert set(first["im_name"]) <= pool and len(set(first["im_name"])) == 20
+    with pytest.raises(ValueError, match="fewer than shot=1000"):
+        tables.select(table, split="train", shot=1000)
+
+
+def test_zero_and_few_shot_helpers():
+    rng = np.random.default_rng(7)
+    classes = ("car", "sofa", "bed", "knife", "pen")
+    table = random_table(rng, 600, classes=classes, source="object3d")
+    train = tables.zero_shot_train(table)
+    novel = set(tables.OBJECTNET3D_NOVEL_CLASSES)
+    assert set(train["cls_name"]) == {"car", "sofa"}
+    assert set(tables.zero_shot_eval(table)["cls_name"]) == {"bed", "knife", "pen"}
+    assert (tables.zero_shot_eval(table)["set"] == "val").all()
+    few = tables.few_shot_train(table, shot=3, seed=0)
+    assert tables.num_rows(few) == 15 and set(few["cls_name"]) == set(classes)
+    assert tables.objectnet3d_base_classes(table) == ("car", "sofa")
+    order = tables.evaluation_classes("objectnet3d", table)
+    assert order[:2] == ("car", "sofa") and set(order[2:]) == novel and len(order) == 22
+
+
+def test_class_lists():
+    assert len(tables.PASCAL3D_CLASSES) == 12 and len(set(tables.PASCAL3D_CLASSES)) == 12
+    assert len(tables.PIX3D_CLASSES) == 9 and len(set(tables.PIX3D_CLASSES)) == 9
+    assert len(set(tables.OBJECTNET3D_NOVEL_CLASSES)) == 20
+    assert tables.evaluation_classes("pix3d") == tables.PIX3D_CLASSES
+    with pytest.raises(ValueError, match="needs the table"):
+        tables.evaluation_classes("objectnet3d")
+    with pytest.raises(ValueError, match="unknown dataset"):
+        tables.evaluation_classes("kitti")
+
+
+# ----------------------------------------------------------------------------------------------
+# Image checks
+
+
+@pytest.mark.parametrize(("suffix", "shape"), [(".jpg", (37, 53, 3)), (".png", (41, 29, 3)), (".jpg", (23, 31))])
+def test_image_size_reads_headers_like_cv2(tmp_path, suffix, shape):
+    rng = np.random.default_rng(8)
+    path = str(tmp_path / f"im{suffix}")
+    assert cv2.imwrite(path, rng.integers(0, 256, shape, dtype=np.uint8))
+    assert tables.image_size(path) == cv2.imread(path, cv2.IMREAD_UNCHANGED).shape[:2]
+
+
+def test_image_size_of_other_and_broken_files(tmp_path):
+    bmp = str(tmp_path / "im.bmp")
+    cv2.imwrite(bmp, np.full((9, 14, 3), 7, np.uint8))
+    assert tables.image_size(bmp) == (9, 14)
+    broken = tmp_path / "broken.jpg"
+    broken.write_bytes(b"\xff\xd8\xff\xe0\x00")
+    assert tables.image_size(broken) is None
+    assert tables.image_size(tmp_path / "absent.jpg") is None
+
+
+def test_validate_images_reports_missing_images_and_outside_boxes(tmp_path):
+    rng = np.random.default_rng(9)
+    os.makedirs(tmp_path / "Images")
+    cv2.imwrite(str(tmp_path / "Images" / "a.jpg"), rng.integers(0, 256, (40, 60, 3), dtype=np.uint8))
+    table = tables.from_columns(
+        {
+            **{name: [valid_record()[name]] * 4 for name in tables.STRING_COLUMNS},
+            **{name: [0] * 4 for name in tables.INT_COLUMNS},
+            **{name: [0.0] * 4 for name in ("azimuth", "elevation", "inplane_rotation", "distance")},
+            "left": [0.0, 10.0, -1.0, 0.0],
+            "upper": [0.0, 5.0, 0.0, 0.0],
+            "right": [60.0, 61.0, 20.0, 10.0],
+            "lower": [40.0, 20.0, 20.0, 10.0],
+            "im_path": ["Images/a.jpg", "Images/a.jpg", "Images/a.jpg", "Images/b.jpg"],
+        }
+    )
+    problems = tables.validate_images(table, tmp_path, "ann.csv")
+    assert len(problems) == 3
+    assert problems[0].startswith("ann.csv: row 2 (line 3): box (10, 5, 61, 20) outside image 'Images/a.jpg'")
+    assert "width 60 and height 40" in problems[0]
+    assert problems[1].startswith("ann.csv: row 3 (line 4): box (-1, 0, 20, 20) outside")
+    assert problems[2].startswith("ann.csv: row 4 (line 5): image") and "missing or unreadable" in problems[2]
