@@ -98,8 +98,9 @@ def relu(x):
 
 def max_pool_3x3_s2(x):
     """torch MaxPool2d(3, stride=2, padding=1) on NHWC: padding never wins the max."""
-    init = jnp.array(-jnp.inf, x.dtype)
-    return jax.lax.reduce_window(x, init, jax.lax.max, (1, 3, 3, 1), (1, 2, 2, 1), ((0, 0), (1, 1), (1, 1), (0, 0)))
+    # A Python-scalar init lets lax recognise the max monoid (reduce_window_max), which is differentiable;
+    # an array init makes a generic reduce_window that reverse-mode autodiff rejects.
+    return jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (1, 3, 3, 1), (1, 2, 2, 1), ((0, 0), (1, 1), (1, 1), (0, 0)))
 
 
 def global_avg_pool(x):
