@@ -1,0 +1,466 @@
+"""Numpy + OpenCV renderer of assembled 3-D shapes with the annotations' camera model (DESIGN.md).
+
+Object frame: x is the object's left-right axis (mirror-symmetric shapes are symmetric about the plane x = 0),
+y front-back, z up. Every mesh is centred on its bounding-box centre and scaled to a bounding sphere of radius 1
+about the origin, so the origin projects to the principal point.
+
+Camera (Pascal3D+'s projection): centre C = d·(cos e·sin a, −cos e·cos a, sin e), R_cam = Rx(e − 90°)·Rz(−a),
+P = diag(f, f, −1)·[R_cam | −R_cam·C], divide by depth, rotate the 2-D point by the in-plane angle i
+counter-clockwise (y up), flip y and add the principal point. Pixel coordinates put pixel centres on integers
+(OpenCV's convention), so the image centre is ((W − 1)/2, (H − 1)/2).
+
+Shapes are unions of convex parts (boxes, prisms, frusta). Within a part, back-face culling leaves faces that never
+overlap; parts are painted far to near using, for every pair, a separating plane found when the mesh is built (the
+part on the camera's side of the plane is in front). Shading is Lambertian with the light fixed in the camera frame
+before the in-plane rotation, so that it is unchanged by in-plane rotation and mirror-symmetric under a flip.
+"""
+
+import functools
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+MIRROR_SYMMETRIC = ("airplane", "car", "chair", "house", "sofa", "table")
+ASYMMETRIC = ("arrow", "lshape", "mug", "stairs")
+SHAPES = tuple(sorted(MIRROR_SYMMETRIC + ASYMMETRIC))
+NUM_VARIANTS = 3  # CAD variants per shape: anisotropic stretches of the base mesh (variant 0 is the base)
+
+FILL_FRACTION = 0.45  # at scale 1 the bounding sphere projects to a radius of FILL_FRACTION · size pixels
+_SHIFT = 4  # sub-pixel bits of cv2.fillConvexPoly
+_AMBIENT, _DIFFUSE = 0.45, 0.55
+_LIGHT_CAMERA = np.array([0.0, 0.5, 1.0]) / math.sqrt(1.25)  # camera frame (x right, y up, z towards the viewer)
+_EPS = 1e-9
+
+# Colour tints (RGB added to a part's colour) by the dominant axis of a face's outward normal. Mirror-symmetric
+# shapes share one tint for both sides so that their colouring stays symmetric; asymmetric shapes get distinct
+# left and right tints so that a view and its mirror image differ.
+_TINTS = {
+    "+x": (45.0, -25.0, -10.0),
+    "-x": (-25.0, 20.0, 45.0),
+    "side": (10.0, 10.0, -20.0),
+    "+y": (-35.0, -35.0, -35.0),
+    "-y": (30.0, 30.0, 30.0),
+    "+z": (20.0, 5.0, 25.0),
+    "-z": (-50.0, -45.0, -40.0),
+}
+
+
+@dataclass(frozen=True)
+class Part:
+    """A convex polyhedron: vertices (V, 3), faces as vertex-index tuples, one RGB colour (0-255)."""
+
+    vertices: np.ndarray
+    faces: tuple
+    colour: tuple
+
+
+@dataclass(frozen=True)
+class Mesh:
+    """Renderable union of convex parts, every face array aligned with `faces`.
+
+    vertices (V, 3); faces: tuple of int arrays (vertex indices, counter-clockwise seen from outside);
+    normals (F, 3) outward unit normals; centres (F, 3) face centroids; colours (F, 3) RGB floats;
+    part_faces: tuple of (start, stop) face ranges per part; part_centres (P, 3);
+    separators (P, P, 4): plane (n, c) with n·x ≥ c on part p's side and n·x ≤ c on part q's side.
+    """
+
+    vertices: np.ndarray
+    faces: tuple
+    normals: np.ndarray
+    centres: np.ndarray
+    colours: np.ndarray
+    part_faces: tuple
+    part_centres: np.ndarray
+    separators: np.ndarray
+
+
+# ----------------------------------------------------------------------------------------------
+# Camera
+
+
+def camera_rotation(azimuth_deg: float, elevation_deg: float):
+    """R_cam = Rx(e − 90°)·Rz(−a), (3, 3)."""
+    a, t = math.radians(-azimuth_deg), math.radians(elevation_deg - 90.0)
+    rz = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, math.cos(t), -math.sin(t)], [0.0, math.sin(t), math.cos(t)]])
+    return rx @ rz
+
+
+def camera_centre(azimuth_deg: float, elevation_deg: float, distance: float):
+    """C = d·(cos e·sin a, −cos e·cos a, sin e), (3,) in object units."""
+    a, e = math.radians(azimuth_deg), math.radians(elevation_deg)
+    return distance * np.array([math.cos(e) * math.sin(a), -math.cos(e) * math.cos(a), math.sin(e)])
+
+
+def focal_for(size: int, scale: float, distance: float) -> float:
+    """Focal length (pixels) putting the unit bounding sphere at `distance` at radius scale·FILL_FRACTION·size."""
+    if distance <= 1.0:
+        raise ValueError(f"camera distance must exceed the bounding radius 1, got {distance}")
+    return scale * FILL_FRACTION * size * math.sqrt(distance * distance - 1.0)
+
+
+def project(points, angles_deg, *, focal: float, distance: float, principal_point):
+    """(N, 3) object points -> ((N, 2) pixel coordinates (x right, y down), (N,) depths), angles in degrees."""
+    azimuth, elevation, inplane = (float(v) for v in angles_deg)
+    rotation = camera_rotation(azimuth, elevation)
+    centre = camera_centre(azimuth, elevation, distance)
+    camera = (np.asarray(points, dtype=np.float64) - centre) @ rotation.T
+    depth = -camera[:, 2]
+    u, v = focal * camera[:, 0] / depth, focal * camera[:, 1] / depth
+    c, s = math.cos(math.radians(inplane)), math.sin(math.radians(inplane))
+    x, y = c * u - s * v, s * u + c * v
+    return np.stack([x + principal_point[0], principal_point[1] - y], axis=1), depth
+
+
+# ----------------------------------------------------------------------------------------------
+# Parts
+
+
+def _polygon_in_plane(polygon, axis: str, position: float):
+    """(k, 2) polygon in the plane perpendicular to `axis` at `position` -> (k, 3) points."""
+    polygon = np.asarray(polygon, dtype=np.float64)
+    level = np.full((len(polygon), 1), float(position))
+    source = {"x": [2, 0, 1], "y": [0, 2, 1], "z": [0, 1, 2]}[axis]  # column of (p0, p1, level) for x, y, z
+    return np.concatenate([polygon, level], axis=1)[:, source]
+
+
+def _newell_normal(points):
+    """(k, 3) planar polygon -> (3,) unnormalised normal, right-handed with the vertex order."""
+    nxt = np.roll(points, -1, axis=0)
+    return np.cross(points, nxt).sum(axis=0)
+
+
+def loft(polygon_low, polygon_high, axis: str, low: float, high: float, colour):
+    """Convex part between two convex polygons (same vertex count) in planes ⟂ `axis` at `low` < `high`."""
+    bottom = _polygon_in_plane(polygon_low, axis, low)
+    top = _polygon_in_plane(polygon_high, axis, high)
+    k = len(bottom)
+    vertices = np.concatenate([bottom, top])
+    faces = [tuple(range(k)), tuple(range(k, 2 * k))]
+    faces += [(j, (j + 1) % k, k + (j + 1) % k, k + j) for j in range(k)]
+    centre = vertices.mean(axis=0)
+    oriented = []
+    for face in faces:
+        points = vertices[list(face)]
+        outward = float(_newell_normal(points) @ (points.mean(axis=0) - centre)) > 0
+        oriented.append(face if outward else tuple(reversed(face)))
+    return Part(vertices, tuple(oriented), tuple(float(c) for c in colour))
+
+
+def prism(polygon, axis: str, low: float, high: float, colour):
+    """Convex polygon (k, 2) extruded along `axis` from `low` to `high`."""
+    return loft(polygon, polygon, axis, low, high, colour)
+
+
+def box(x0, x1, y0, y1, z0, z1, colour):
+    """Axis-aligned box [x0, x1] × [y0, y1] × [z0, z1]."""
+    return prism([(x0, y0), (x1, y0), (x1, y1), (x0, y1)], "z", z0, z1, colour)
+
+
+def regular_polygon(sides: int, radius: float, centre=(0.0, 0.0), flat_at_zero: bool = True):
+    """(sides, 2) regular polygon; with flat_at_zero an edge (not a vertex) faces the +first-coordinate direction."""
+    offset = math.pi / sides if flat_at_zero else 0.0
+    angles = offset + 2.0 * math.pi * np.arange(sides) / sides
+    return np.stack([centre[0] + radius * np.cos(angles), centre[1] + radius * np.sin(angles)], axis=1)
+
+
+def mirrored(part: Part) -> Part:
+    """The part reflected through the plane x = 0 (faces reversed to stay outward)."""
+    vertices = part.vertices * np.array([-1.0, 1.0, 1.0])
+    return Part(vertices, tuple(tuple(reversed(f)) for f in part.faces), part.colour)
+
+
+def with_mirror(part: Part):
+    """[part, its mirror image through x = 0]."""
+    return [part, mirrored(part)]
+
+
+# ----------------------------------------------------------------------------------------------
+# Shape classes (object units; normalised later). Colours RGB.
+
+
+def _airplane():
+    radius = 0.16
+    apothem = radius * math.cos(math.pi / 8)
+    section = regular_polygon(8, radius)  # (x, z), flat faces on the axes
+    fuselage = prism(section, "y", -0.8, 1.0, (200, 200, 210))
+    nose = loft(section * 0.25, section, "y", -1.1, -0.8, (220, 60, 50))
+    wing = prism([(apothem, -0.25), (1.05, 0.12), (1.05, 0.3), (apothem, 0.2)], "z", -0.03, 0.03, (60, 110, 200))
+    tail_wing = prism([(apothem, 0.7), (0.45, 0.9), (0.45, 1.0), (apothem, 1.0)], "z", -0.02, 0.02, (60, 110, 200))
+    fin = prism([(0.62, apothem), (1.0, apothem), (1.0, 0.6), (0.86, 0.6)], "x", -0.02, 0.02, (230, 170, 40))
+    return [fuselage, nose, *with_mirror(wing), *with_mirror(tail_wing), fin]
+
+
+def _arrow():
+    shaft = box(-0.8, 0.2, -0.1, 0.1, -0.15, 0.15, (230, 120, 40))
+    head = prism([(0.2, -0.42), (0.85, 0.0), (0.2, 0.42)], "y", -0.1, 0.1, (240, 200, 60))
+    post = box(-0.55, -0.43, -0.06, 0.06, -1.0, -0.15, (120, 120, 130))
+    return [shaft, head, post]
+
+
+def _car():
+    body = box(-0.45, 0.45, -1.0, 1.0, 0.16, 0.55, (200, 40, 40))
+    cabin = prism([(-0.5, 0.55), (0.55, 0.55), (0.35, 0.88), (-0.25, 0.88)], "x", -0.38, 0.38, (150, 200, 230))
+    wheels = []
+    for y in (-0.6, 0.6):
+        wheel = prism(regular_polygon(8, 0.19, centre=(y, 0.19)), "x", 0.45, 0.58, (40, 40, 45))
+        wheels += with_mirror(wheel)
+    return [body, cabin, *wheels]
+
+
+def _chair():
+    width, depth, height, seat, leg = 0.9, 0.85, 0.75, 0.1, 0.1
+    parts = [box(-width / 2, width / 2, -depth / 2, depth / 2, height, height + seat, (170, 110, 60))]
+    for y in (-depth / 2, depth / 2 - leg):
+        parts += with_mirror(box(width / 2 - leg, width / 2, y, y + leg, 0.0, height, (90, 60, 40)))
+    parts.append(
+        box(-width / 2, width / 2, depth / 2 - 0.1, depth / 2, height + seat, height + seat + 0.9, (190, 140, 80))
+    )
+    return parts
+
+
+def _house():
+    walls = box(-0.6, 0.6, -0.5, 0.5, 0.0, 0.75, (230, 220, 180))
+    roof = prism([(-0.72, 0.75), (0.72, 0.75), (0.0, 1.25)], "y", -0.6, 0.6, (170, 50, 40))
+    door = box(-0.14, 0.14, -0.53, -0.5, 0.0, 0.42, (110, 70, 40))
+    window = box(0.6, 0.62, -0.22, 0.22, 0.3, 0.55, (90, 160, 220))
+    return [walls, roof, door, *with_mirror(window)]
+
+
+def _lshape():
+    upright = box(-0.5, -0.1, -0.3, 0.3, 0.0, 1.2, (60, 170, 90))
+    foot = box(-0.1, 0.7, -0.3, 0.3, 0.0, 0.4, (80, 120, 200))
+    return [upright, foot]
+
+
+def _mug():
+    radius, height = 0.45, 1.0
+    apothem = radius * math.cos(math.pi / 12)
+    body = prism(regular_polygon(12, radius), "z", 0.0, height, (235, 235, 225))
+    top = prism(regular_polygon(12, radius * 0.85), "z", height, height + 0.01, (60, 40, 30))  # the coffee
+    grip = (180, 40, 60)
+    upper = box(apothem, apothem + 0.25, -0.06, 0.06, 0.72, 0.84, grip)
+    lower = box(apothem, apothem + 0.25, -0.06, 0.06, 0.16, 0.28, grip)
+    side = box(apothem + 0.25, apothem + 0.37, -0.06, 0.06, 0.16, 0.84, grip)
+    return [body, top, upper, lower, side]
+
+
+def _sofa():
+    parts = [box(-0.8, 0.8, -0.4, 0.4, 0.12, 0.42, (70, 90, 160))]
+    parts.append(box(-0.8, 0.8, 0.22, 0.4, 0.42, 0.95, (90, 110, 180)))
+    parts += with_mirror(box(0.62, 0.8, -0.4, 0.22, 0.42, 0.62, (60, 75, 140)))
+    for y in (-0.38, 0.3):
+        parts += with_mirror(box(0.66, 0.76, y, y + 0.08, 0.0, 0.12, (50, 35, 25)))
+    return parts
+
+
+def _stairs():
+    colours = [(200, 160, 120), (160, 200, 120), (120, 160, 200)]
+    return [box(-0.6 + 0.4 * k, 0.6, -0.4, 0.4, 0.3 * k, 0.3 * (k + 1), colour) for k, colour in enumerate(colours)]
+
+
+def _table():
+    width, depth, height, top, leg = 1.4, 0.8, 0.7, 0.08, 0.09
+    parts = [box(-width / 2, width / 2, -depth / 2, depth / 2, height, height + top, (150, 100, 60))]
+    for y in (-depth / 2, depth / 2 - leg):
+        parts += with_mirror(box(width / 2 - leg, width / 2, y, y + leg, 0.0, height, (100, 70, 45)))
+    parts.append(box(-0.3, 0.3, -depth / 2, -depth / 2 + 0.35, height - 0.14, height, (200, 170, 90)))  # drawer
+    return parts
+
+
+_BUILDERS = {
+    "airplane": _airplane,
+    "arrow": _arrow,
+    "car": _car,
+    "chair": _chair,
+    "house": _house,
+    "lshape": _lshape,
+    "mug": _mug,
+    "sofa": _sofa,
+    "stairs": _stairs,
+    "table": _table,
+}
+
+
+# ----------------------------------------------------------------------------------------------
+# Mesh assembly
+
+
+def _tint_key(normal, symmetric: bool) -> str:
+    axis = int(np.argmax(np.abs(normal)))
+    if axis == 0 and symmetric:
+        return "side"
+    return ("+" if normal[axis] > 0 else "-") + "xyz"[axis]
+
+
+def _face_planes(part_vertices, faces):
+    """Outward unit normals (F, 3) and offsets (F,) of a convex part's faces."""
+    normals, offsets = [], []
+    for face in faces:
+        points = part_vertices[list(face)]
+        normal = _newell_normal(points)
+        normal = normal / np.linalg.norm(normal)
+        normals.append(normal)
+        offsets.append(float(normal @ points.mean(axis=0)))
+    return np.array(normals), np.array(offsets)
+
+
+def _edges(faces):
+    return {tuple(sorted((f[j], f[(j + 1) % len(f)]))) for f in faces for j in range(len(f))}
+
+
+def _separator(part_p: Part, part_q: Part, tolerance: float):
+    """Plane (n, c), ‖n‖ = 1, with part_p in n·x ≥ c and part_q in n·x ≤ c; raises if the parts interpenetrate."""
+    vp, vq = part_p.vertices, part_q.vertices
+    candidates = []
+    normals, offsets = _face_planes(vq, part_q.faces)  # faces of q: q is on the negative side already
+    candidates += list(zip(normals, offsets, strict=True))
+    normals, offsets = _face_planes(vp, part_p.faces)
+    candidates += list(zip(-normals, -offsets, strict=True))
+    for n, c in candidates:
+        if np.all(vp @ n >= c - tolerance) and np.all(vq @ n <= c + tolerance):
+            return np.append(n, c)
+    for a0, a1 in _edges(part_p.faces):
+        for b0, b1 in _edges(part_q.faces):
+            n = np.cross(vp[a1] - vp[a0], vq[b1] - vq[b0])
+            norm = np.linalg.norm(n)
+            if norm < 1e-9:
+                continue
+            n = n / norm
+            c = float(n @ vp[a0])
+            if np.all(vp @ n >= c - tolerance) and np.all(vq @ n <= c + tolerance):
+                return np.append(n, c)
+            if np.all(vp @ n <= c + tolerance) and np.all(vq @ n >= c - tolerance):
+                return np.append(-n, -c)
+    raise ValueError("mesh parts interpenetrate: no separating plane between two convex parts")
+
+
+def _variant_stretch(shape: str, variant: int):
+    """(3,) per-axis stretch of CAD variant `variant` (1 for variant 0)."""
+    if not 0 <= variant < NUM_VARIANTS:
+        raise ValueError(f"variant must be in [0, {NUM_VARIANTS}), got {variant}")
+    if variant == 0:
+        return np.ones(3)
+    rng = np.random.default_rng([SHAPES.index(shape), variant])
+    return rng.uniform(0.78, 1.28, size=3)
+
+
+@functools.cache
+def mesh(shape: str, variant: int = 0) -> Mesh:
+    """The normalised mesh of `shape` (one of SHAPES), CAD variant `variant` in [0, NUM_VARIANTS)."""
+    if shape not in _BUILDERS:
+        raise ValueError(f"unknown shape {shape!r}; expected one of {SHAPES}")
+    stretch = _variant_stretch(shape, variant)
+    parts = [Part(p.vertices * stretch, p.faces, p.colour) for p in _BUILDERS[shape]()]
+    everything = np.concatenate([p.vertices for p in parts])
+    middle = (everything.min(axis=0) + everything.max(axis=0)) / 2.0
+    radius = np.linalg.norm(everything - middle, axis=1).max()
+    parts = [Part((p.vertices - middle) / radius, p.faces, p.colour) for p in parts]
+
+    symmetric = shape in MIRROR_SYMMETRIC
+    vertices, faces, normals, centres, colours, ranges = [], [], [], [], [], []
+    base = 0
+    for part in parts:
+        part_normals, _ = _face_planes(part.vertices, part.faces)
+        start = len(faces)
+        for face, normal in zip(part.faces, part_normals, strict=True):
+            faces.append(np.array(face, dtype=np.intp) + base)
+            normals.append(normal)
+            centres.append(part.vertices[list(face)].mean(axis=0))
+            colours.append(np.clip(np.array(part.colour) + _TINTS[_tint_key(normal, symmetric)], 0.0, 255.0))
+        ranges.append((start, len(faces)))
+        vertices.append(part.vertices)
+        base += len(part.vertices)
+
+    count = len(parts)
+    separators = np.zeros((count, count, 4))
+    for p in range(count):
+        for q in range(p + 1, count):
+            plane = _separator(parts[p], parts[q], tolerance=1e-7)
+            separators[p, q], separators[q, p] = plane, -plane
+    return Mesh(
+        vertices=np.concatenate(vertices),
+        faces=tuple(faces),
+        normals=np.array(normals),
+        centres=np.array(centres),
+        colours=np.array(colours),
+        part_faces=tuple(ranges),
+        part_centres=np.array([p.vertices.mean(axis=0) for p in parts]),
+        separators=separators,
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Rendering
+
+
+def paint_order(shape_mesh: Mesh, camera_position):
+    """Part indices far to near for a camera at `camera_position` (3,), from the pairwise separating planes.
+
+    A part is in front of another when the camera lies strictly on its side of their plane; parts are drawn by
+    increasing number of parts they are in front of (exact when that relation is transitive), ties farthest first.
+    """
+    sides = shape_mesh.separators[..., :3] @ camera_position - shape_mesh.separators[..., 3]
+    in_front = (sides > _EPS).sum(axis=1)
+    distance = np.linalg.norm(shape_mesh.part_centres - camera_position, axis=1)
+    return np.lexsort((-distance, in_front))
+
+
+def render(
+    shape: str,
+    angles_deg,
+    *,
+    size: int = 128,
+    scale: float = 1.0,
+    center=None,
+    background=None,
+    distance: float = 5.0,
+    variant: int = 0,
+):
+    """Render `shape` at (azimuth, elevation, in-plane) degrees -> (image uint8 (size, size, 3) RGB, mask bool).
+
+    scale: the bounding sphere projects to a radius of scale·FILL_FRACTION·size pixels.
+    center: principal point (x, y) in pixels, where the object's origin lands; default the image centre
+    ((size − 1)/2, (size − 1)/2). background: (size, size, 3) uint8 RGB (copied) or None for black.
+    distance: camera distance d in bounding radii (> 1). variant: CAD variant in [0, NUM_VARIANTS).
+    """
+    shape_mesh = mesh(shape, variant)
+    if center is None:
+        center = ((size - 1) / 2.0, (size - 1) / 2.0)
+    if background is None:
+        image = np.zeros((size, size, 3), dtype=np.uint8)
+    else:
+        if background.shape != (size, size, 3) or background.dtype != np.uint8:
+            raise ValueError(f"background must be ({size}, {size}, 3) uint8, got {background.shape} {background.dtype}")
+        image = background.copy()
+    mask = np.zeros((size, size), dtype=np.uint8)
+
+    azimuth, elevation = float(angles_deg[0]), float(angles_deg[1])
+    focal = focal_for(size, scale, distance)
+    pixels, _ = project(shape_mesh.vertices, angles_deg, focal=focal, distance=distance, principal_point=center)
+    fixed = np.round(pixels * (1 << _SHIFT)).astype(np.int32)
+
+    position = camera_centre(azimuth, elevation, distance)
+    facing = np.einsum("fk,fk->f", shape_mesh.normals, position - shape_mesh.centres) > _EPS
+    camera_normals = shape_mesh.normals @ camera_rotation(azimuth, elevation).T
+    shade = _AMBIENT + _DIFFUSE * np.maximum(camera_normals @ _LIGHT_CAMERA, 0.0)
+    colours = np.clip(shape_mesh.colours * shade[:, None], 0, 255).round().astype(np.uint8).tolist()
+
+    for part in paint_order(shape_mesh, position):
+        start, stop = shape_mesh.part_faces[part]
+        for f in range(start, stop):
+            if facing[f]:
+                points = fixed[shape_mesh.faces[f]]
+                cv2.fillConvexPoly(image, points, colours[f], lineType=cv2.LINE_8, shift=_SHIFT)
+                cv2.fillConvexPoly(mask, points, 1, lineType=cv2.LINE_8, shift=_SHIFT)
+    return image, mask.astype(bool)
+
+
+def mask_box(mask):
+    """Tight box (left, upper, right, lower) of a bool mask, right/lower exclusive; raises on an empty mask."""
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if len(rows) == 0:
+        raise ValueError("empty mask has no box")
+    return int(cols[0]), int(rows[0]), int(cols[-1]) + 1, int(rows[-1]) + 1

@@ -1,0 +1,276 @@
+"""Synthetic viewpoint dataset: rendered shapes on cluttered backgrounds, in the annotation-table format.
+
+    python -m pcjax.data.synthetic OUT --images N --seed S [--size 128] [--val-fraction 0.2] [--overwrite]
+
+writes OUT/images/NNNNNN.jpg and OUT/annotations.csv (pcjax.data.table format, im_path relative to OUT).
+Every image shows one object of SHAPES (see pcjax.data.render for the shapes and the camera model) at a random
+pose, scale and position, fully inside the image. Rows of UNSEEN_CLASSES are all in the val split (kept out of
+training, for class-agnostic evaluation); the other classes are split train/val at random. Image k depends only
+on (seed, k), so a dataset is reproducible byte for byte from its seed.
+"""
+
+import argparse
+import math
+import os
+import shutil
+import sys
+import tempfile
+import time
+
+import cv2
+import numpy as np
+
+from pcjax.data import table as tables
+from pcjax.data.render import FILL_FRACTION, MIRROR_SYMMETRIC, NUM_VARIANTS, SHAPES, mask_box, render
+
+__all__ = [
+    "SHAPES",
+    "UNSEEN_CLASSES",
+    "MIRROR_SYMMETRIC",
+    "render",
+    "random_background",
+    "sample_scene",
+    "build_dataset",
+]
+
+UNSEEN_CLASSES = ("sofa", "stairs")  # one mirror-symmetric and one asymmetric class, each with a seen relative
+SOURCE = "synthetic"
+ELEVATION_RANGE_DEG = (-30.0, 65.0)
+DISTANCE_RANGE = (2.5, 8.0)  # camera distance in bounding radii
+SCALE_RANGE = (0.45, 1.0)  # see render(): bounding-sphere radius scale·FILL_FRACTION·size pixels
+SMALL_INPLANE_STD_DEG = 8.0  # most in-plane rotations are small ...
+LARGE_INPLANE_FRACTION = 0.2  # ... the rest uniform in [-180, 180)
+JPEG_QUALITY = 90
+_DECIMALS = 4  # labels are rounded before rendering, so the CSV holds exactly the rendered pose
+
+
+def random_background(rng, size: int):
+    """(size, size, 3) uint8 RGB clutter: a colour gradient, blurred blobs, random shapes and lines, pixel noise."""
+    low, high = rng.uniform(0, 255, size=(2, 3))
+    theta = rng.uniform(0.0, 2.0 * math.pi)
+    ramp = np.linspace(0.0, 1.0, size)
+    t = np.clip(0.5 + (ramp[None, :] - 0.5) * math.cos(theta) + (ramp[:, None] - 0.5) * math.sin(theta), 0, 1)
+    blobs = cv2.resize(rng.uniform(-60, 60, size=(4, 4, 3)), (size, size), interpolation=cv2.INTER_CUBIC)
+    image = np.clip(low + t[..., None] * (high - low) + blobs, 0, 255).astype(np.uint8)
+    for _ in range(int(rng.integers(6, 18))):
+        colour = rng.integers(0, 256, size=3).tolist()
+        kind = int(rng.integers(4))
+        x, y = rng.integers(-size // 4, size + size // 4, size=2).tolist()
+        extent = int(rng.integers(size // 16, size // 3))
+        if kind == 0:
+            cv2.circle(image, (x, y), extent, colour, -1 if rng.random() < 0.7 else 2)
+        elif kind == 1:
+            cv2.rectangle(image, (x, y), (x + extent, y + int(rng.integers(2, size // 3))), colour, -1)
+        elif kind == 2:
+            end = rng.integers(-size // 4, size + size // 4, size=2).tolist()
+            cv2.line(image, (x, y), tuple(end), colour, int(rng.integers(1, 5)))
+        else:
+            points = rng.integers(-size // 4, size + size // 4, size=(3, 2)).astype(np.int32)
+            cv2.fillConvexPoly(image, points, colour)
+    noise = rng.integers(-12, 13, size=(size, size, 3), dtype=np.int16)
+    return np.clip(image.astype(np.int16) + noise, 0, 255).astype(np.uint8)
+
+
+def sample_inplane(rng) -> float:
+    """In-plane rotation in degrees, [-180, 180): mostly small (normal, clipped to ±45°), sometimes any."""
+    if rng.random() < LARGE_INPLANE_FRACTION:
+        return float(rng.uniform(-180.0, 180.0))
+    return float(np.clip(rng.normal(0.0, SMALL_INPLANE_STD_DEG), -45.0, 45.0))
+
+
+def sample_scene(rng, size: int = 128):
+    """Random scene -> dict shape, variant, angles (3,) degrees, distance, scale, center (x, y) pixels.
+
+    The object's bounding sphere lies inside the (size, size) image, so it is never truncated.
+    """
+    shape = SHAPES[int(rng.integers(len(SHAPES)))]
+    variant = int(rng.integers(NUM_VARIANTS))
+    azimuth = float(rng.uniform(0.0, 360.0)) % 360.0
+    elevation = float(rng.uniform(*ELEVATION_RANGE_DEG))
+    angles = np.round(np.array([azimuth, elevation, sample_inplane(rng)]), _DECIMALS)
+    angles[0] %= 360.0
+    distance = round(float(rng.uniform(*DISTANCE_RANGE)), _DECIMALS)
+    scale = float(rng.uniform(*SCALE_RANGE))
+    radius = scale * FILL_FRACTION * size
+    center = tuple(rng.uniform(radius, size - 1 - radius, size=2).tolist())
+    return {
+        "shape": shape,
+        "variant": variant,
+        "angles": angles,
+        "distance": distance,
+        "scale": scale,
+        "center": center,
+    }
+
+
+def render_sample(seed: int, index: int, size: int = 128):
+    """Image `index` of the dataset of `seed` -> (image uint8 RGB (size, size, 3), box (4,) ints, scene dict)."""
+    rng = np.random.default_rng([seed, index])
+    scene = sample_scene(rng, size)
+    background = random_background(rng, size)
+    image, mask = render(
+        scene["shape"],
+        scene["angles"],
+        size=size,
+        scale=scene["scale"],
+        center=scene["center"],
+        background=background,
+        distance=scene["distance"],
+        variant=scene["variant"],
+    )
+    return image, mask_box(mask), scene
+
+
+def _is_val(seed: int, index: int, shape: str, val_fraction: float) -> bool:
+    if shape in UNSEEN_CLASSES:
+        return True
+    return bool(np.random.default_rng([seed, index, 1]).random() < val_fraction)
+
+
+def _encode_jpeg(image_rgb):
+    ok, data = cv2.imencode(
+        ".jpg", cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
+    )
+    if not ok:
+        raise RuntimeError("cv2.imencode failed to encode a JPEG")
+    return data.tobytes()
+
+
+def _prepare_target(out_dir: str, overwrite: bool) -> None:
+    if os.path.lexists(out_dir) and not os.path.isdir(out_dir):
+        raise FileExistsError(f"{out_dir}: exists and is not a folder")
+    if os.path.isdir(out_dir) and os.listdir(out_dir) and not overwrite:
+        raise FileExistsError(f"{out_dir}: folder exists and is not empty (pass overwrite=True / --overwrite)")
+
+
+def _move_into_place(temp_dir: str, out_dir: str) -> None:
+    """Rename the finished temp folder to out_dir, replacing an existing out_dir."""
+    if not os.path.exists(out_dir):
+        os.rename(temp_dir, out_dir)
+        return
+    parent, name = os.path.split(out_dir)
+    old = tempfile.mkdtemp(prefix=f".{name}.old-", dir=parent)
+    os.rename(out_dir, os.path.join(old, name))
+    os.rename(temp_dir, out_dir)
+    shutil.rmtree(old)
+
+
+def build_dataset(
+    out_dir, *, images: int, seed: int, size: int = 128, val_fraction: float = 0.2, overwrite=False, progress=None
+):
+    """Render `images` images into out_dir -> path of out_dir/annotations.csv.
+
+    Written into a temp folder beside out_dir (images first, the CSV last) and renamed into place, so out_dir is
+    either absent/unchanged or complete. An existing non-empty out_dir raises FileExistsError unless `overwrite`.
+    progress: optional callable(done, total) called after every image.
+    """
+    if images < 1:
+        raise ValueError(f"images must be >= 1, got {images}")
+    if not 0.0 <= val_fraction <= 1.0:
+        raise ValueError(f"val_fraction must be in [0, 1], got {val_fraction}")
+    out_dir = os.path.abspath(os.fspath(out_dir))
+    _prepare_target(out_dir, overwrite)
+    parent, name = os.path.split(out_dir)
+    os.makedirs(parent, exist_ok=True)
+    temp_dir = tempfile.mkdtemp(prefix=f".{name}.tmp-", dir=parent)
+    try:
+        os.mkdir(os.path.join(temp_dir, "images"))
+        columns = {column: [] for column in tables.COLUMNS}
+        for index in range(images):
+            image, box, scene = render_sample(seed, index, size)
+            im_name = f"{index:06d}"
+            im_path = f"images/{im_name}.jpg"
+            with open(os.path.join(temp_dir, im_path), "wb") as handle:
+                handle.write(_encode_jpeg(image))
+            row = {
+                "source": SOURCE,
+                "set": "val" if _is_val(seed, index, scene["shape"], val_fraction) else "train",
+                "cls_name": scene["shape"],
+                "im_name": im_name,
+                "object": 1,
+                "cad_index": str(scene["variant"] + 1),
+                "truncated": 0,
+                "occluded": 0,
+                "difficult": 0,
+                "azimuth": scene["angles"][0],
+                "elevation": scene["angles"][1],
+                "inplane_rotation": scene["angles"][2],
+                "left": box[0],
+                "upper": box[1],
+                "right": box[2],
+                "lower": box[3],
+                "has_keypoints": 1,
+                "distance": scene["distance"],
+                "im_path": im_path,
+            }
+            for column, value in row.items():
+                columns[column].append(value)
+            if progress is not None:
+                progress(index + 1, images)
+        tables.write_table(os.path.join(temp_dir, "annotations.csv"), _as_table(columns))
+        _move_into_place(temp_dir, out_dir)
+    except BaseException:
+        shutil.rmtree(temp_dir, ignore_errors=True)
+        raise
+    return os.path.join(out_dir, "annotations.csv")
+
+
+def _as_table(columns):
+    table = {}
+    for name in tables.COLUMNS:
+        if name in tables.STRING_COLUMNS:
+            table[name] = np.array(columns[name], dtype=str)
+        elif name in tables.INT_COLUMNS:
+            table[name] = np.array(columns[name], dtype=np.int64)
+        else:
+            table[name] = np.array(columns[name], dtype=np.float64)
+    return table
+
+
+class _Progress:
+    """Prints done/total, images/s and ETA to stderr at most a few times per second."""
+
+    def __init__(self, interval_s: float = 0.5):
+        self.start = time.perf_counter()
+        self.last = -math.inf
+        self.interval_s = interval_s
+
+    def __call__(self, done: int, total: int) -> None:
+        now = time.perf_counter()
+        if now - self.last < self.interval_s and done < total:
+            return
+        self.last = now
+        rate = done / max(now - self.start, 1e-9)
+        eta = (total - done) / rate
+        end = "\n" if done == total else ""
+        print(f"\r{done}/{total} images  {rate:7.1f} images/s  ETA {eta:6.1f} s", end=end, file=sys.stderr, flush=True)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m pcjax.data.synthetic", description=__doc__.split("\n\n")[0])
+    parser.add_argument("out", help="output folder (created; must be absent or empty unless --overwrite)")
+    parser.add_argument("--images", type=int, required=True, help="number of images")
+    parser.add_argument("--seed", type=int, required=True, help="random seed (same seed, same bytes)")
+    parser.add_argument("--size", type=int, default=128, help="image side in pixels (default 128)")
+    parser.add_argument("--val-fraction", type=float, default=0.2, help="val share of the seen classes (default 0.2)")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    args = parser.parse_args(argv)
+    try:
+        path = build_dataset(
+            args.out,
+            images=args.images,
+            seed=args.seed,
+            size=args.size,
+            val_fraction=args.val_fraction,
+            overwrite=args.overwrite,
+            progress=_Progress(),
+        )
+    except (ValueError, FileExistsError, OSError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
