@@ -1,0 +1,499 @@
+"""Annotation tables from the raw Pascal3D+, ObjectNet3D and Pix3D downloads (the reference's semantics).
+
+    python -m pcjax.data.build pascal3d|objectnet3d|pix3d RAW_ROOT [--out CSV] [--check-images]
+
+Rows follow the reference's create_annotation scripts: one row per annotated object, degrees as the
+datasets store them, `im_path` relative to RAW_ROOT. Difficult objects and elevation = 90 rows are kept
+here and dropped by `pcjax.data.table.select`, as in the reference.
+
+Boxes: Pascal3D+ and ObjectNet3D store 1-based MATLAB boxes [x1, y1, x2, y2] (x2, y2 inclusive). Like the
+reference, we truncate them to integers and use them unchanged as (left, upper, right, lower) with
+right/lower exclusive: right and lower are then exact, left and upper one pixel inside the object.
+Pix3D boxes are copied unchanged. This keeps crops identical to the reference's.
+
+scipy (scipy.io.loadmat) is needed for the MATLAB datasets; it is imported only here.
+"""
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+from pcjax.data import table as tables
+
+DATASETS = ("pascal3d", "objectnet3d", "pix3d")
+DEFAULT_CSV_NAMES = {"pascal3d": "Pascal3D.csv", "objectnet3d": "ObjectNet3D.csv", "pix3d": "Pix3D.csv"}
+
+
+class BuildError(ValueError):
+    """The raw dataset does not have the expected layout or content; the message names the file."""
+
+
+# ----------------------------------------------------------------------------------------------
+# MATLAB record access (scipy.io.loadmat with its defaults: structs are numpy records, every
+# value an array of at least two dimensions)
+
+
+def _load_record(path):
+    """The `record` struct of a Pascal3D+ / ObjectNet3D annotation file, as a numpy record."""
+    import scipy.io
+
+    try:
+        mat = scipy.io.loadmat(path)
+    except (OSError, ValueError, NotImplementedError) as error:
+        raise BuildError(f"{path}: cannot read MATLAB annotation: {error}") from error
+    if "record" not in mat or mat["record"].size != 1:
+        raise BuildError(f"{path}: no 1x1 'record' struct")
+    return mat["record"].flat[0]
+
+
+def _field(struct, name):
+    """Value of field `name` of a numpy record, or None when the field is absent."""
+    names = struct.dtype.names or ()
+    return struct[name] if name in names else None
+
+
+def _scalar(value):
+    """Python scalar held by a one-element array, or None when missing or empty."""
+    if value is None:
+        return None
+    array = np.asarray(value)
+    if array.size != 1:
+        return None
+    item = array.flat[0]
+    return item.item() if isinstance(item, np.generic) else item
+
+
+def _substruct(value):
+    """The 1x1 struct held by `value`, or None when missing, empty or not a struct."""
+    if value is None or value.size == 0 or value.dtype.names is None:
+        return None
+    return value.flat[0]
+
+
+def _text(value):
+    item = _scalar(value)
+    if isinstance(item, bytes):
+        return item.decode()
+    return "" if item is None else str(item)
+
+
+def _index_text(value) -> str:
+    """CAD index as text: integral numbers without a decimal point."""
+    item = _scalar(value)
+    if isinstance(item, float) and item.is_integer():
+        return str(int(item))
+    return "" if item is None else str(item)
+
+
+def _flag(value, where: str, name: str) -> int:
+    item = _scalar(value)
+    if item is None:
+        raise BuildError(f"{where}: field {name!r} is missing or not a scalar")
+    return int(item)
+
+
+def _viewpoint_angles(viewpoint):
+    """(azimuth, elevation, theta) in degrees: fine azimuth/elevation, else the coarse ones; None if absent."""
+    azimuth, elevation = _scalar(_field(viewpoint, "azimuth")), _scalar(_field(viewpoint, "elevation"))
+    if azimuth is None or elevation is None:
+        azimuth = _scalar(_field(viewpoint, "azimuth_coarse"))
+        elevation = _scalar(_field(viewpoint, "elevation_coarse"))
+    theta = _scalar(_field(viewpoint, "theta"))
+    if azimuth is None or elevation is None or theta is None:
+        return None
+    return float(azimuth), float(elevation), float(theta)
+
+
+def _reference_box(bbox, where: str):
+    """1-based MATLAB box -> (left, upper, right, lower), truncated to integers as the reference does."""
+    values = np.asarray(bbox, dtype=np.float64).reshape(-1) if bbox is not None else np.zeros(0)
+    if values.size != 4 or not np.isfinite(values).all():
+        raise BuildError(f"{where}: bbox must hold 4 finite numbers, got {bbox!r}")
+    return tuple(float(v) for v in np.trunc(values))
+
+
+def _distance(viewpoint) -> float:
+    value = _scalar(_field(viewpoint, "distance"))
+    return math.nan if value is None else float(value)
+
+
+def _pascal_has_keypoints(obj) -> int:
+    """1 when `anchors` is a struct naming at least one keypoint (the reference's len(anchors) > 0)."""
+    anchors = _substruct(_field(obj, "anchors"))
+    return int(anchors is not None and len(anchors.dtype.names) > 0)
+
+
+def _objectnet3d_has_keypoints(obj) -> int:
+    """1 when the `anchors` field exists and is not empty (the reference's objects[i]['anchors'][0])."""
+    anchors = _field(obj, "anchors")
+    return int(anchors is not None and anchors.ndim >= 1 and anchors.shape[0] > 0)
+
+
+def _problem(row: dict):
+    """Why a row cannot enter a table (bad box or angle), or None. Same checks as read_table."""
+    if row["right"] <= row["left"] or row["lower"] <= row["upper"]:
+        return "bad_box"
+    for column, (low, high) in tables.ANGLE_RANGES.items():
+        if not low <= row[column] <= high:
+            return "angle_out_of_range"
+    return None
+
+
+class _Collector:
+    """Accumulates rows and counts of what was skipped, calling progress(images_done, images_total, rows)."""
+
+    def __init__(self, total_images: int, progress):
+        self.columns = {name: [] for name in tables.COLUMNS}
+        self.counts = {"images": 0, "rows": 0}
+        self.total_images = total_images
+        self.progress = progress
+
+    def add(self, row: dict) -> None:
+        problem = _problem(row)
+        if problem is not None:
+            self.skip(problem)
+            return
+        for name in tables.COLUMNS:
+            self.columns[name].append(row[name])
+        self.counts["rows"] += 1
+
+    def skip(self, reason: str) -> None:
+        key = f"skipped_{reason}"
+        self.counts[key] = self.counts.get(key, 0) + 1
+
+    def image_done(self) -> None:
+        self.counts["images"] += 1
+        if self.progress is not None:
+            self.progress(self.counts["images"], self.total_images, self.counts["rows"])
+
+    def result(self):
+        return tables.from_columns(self.columns), dict(self.counts)
+
+
+def _object_row(
+    obj, viewpoint, angles, where: str, *, source, subset, cls_name, im_name, index, has_keypoints, im_path
+):
+    """Table row of a MATLAB object whose viewpoint struct and (azimuth, elevation, theta) are given."""
+    left, upper, right, lower = _reference_box(_field(obj, "bbox"), where)
+    azimuth, elevation, theta = angles
+    return {
+        "source": source,
+        "set": subset,
+        "cls_name": cls_name,
+        "im_name": im_name,
+        "object": index,
+        "cad_index": _index_text(_field(obj, "cad_index")),
+        "truncated": _flag(_field(obj, "truncated"), where, "truncated"),
+        "occluded": _flag(_field(obj, "occluded"), where, "occluded"),
+        "difficult": _flag(_field(obj, "difficult"), where, "difficult"),
+        "azimuth": azimuth,
+        "elevation": elevation,
+        "inplane_rotation": theta,
+        "left": left,
+        "upper": upper,
+        "right": right,
+        "lower": lower,
+        "has_keypoints": has_keypoints,
+        "distance": _distance(viewpoint),
+        "im_path": im_path,
+    }
+
+
+def _objects(record, path):
+    objects = _field(record, "objects")
+    if objects is None:
+        raise BuildError(f"{path}: record has no 'objects' field")
+    if objects.size == 0:
+        return []
+    if objects.dtype.names is None:
+        raise BuildError(f"{path}: record.objects is not a struct array")
+    return list(objects.reshape(-1))
+
+
+def _read_list(path):
+    """Non-empty lines of a text file, first whitespace-separated token of each."""
+    try:
+        with open(path, encoding="utf-8") as handle:
+            return [line.split()[0] for line in handle if line.strip()]
+    except OSError as error:
+        raise BuildError(f"{path}: cannot read image list: {error}") from error
+
+
+def _list_images(folder):
+    try:
+        return sorted(name for name in os.listdir(folder) if not name.startswith("."))
+    except OSError as error:
+        raise BuildError(f"{folder}: cannot list images: {error}") from error
+
+
+# ----------------------------------------------------------------------------------------------
+# Pascal3D+
+
+
+def _pascal3d_jobs(root, classes):
+    """(subset, database, cls, image file) in the reference's order, with the VOC val split applied."""
+    jobs = []
+    for subset in ("train", "val"):
+        for database in ("imagenet", "pascal"):
+            if subset == "val" and database == "imagenet":
+                continue
+            for cls in classes:
+                images = _list_images(os.path.join(root, "Images", f"{cls}_{database}"))
+                if database == "pascal":
+                    voc_list = os.path.join(
+                        root, "PASCAL", "VOCdevkit", "VOC2012", "ImageSets", "Main", f"{cls}_val.txt"
+                    )
+                    val_names = set(_read_list(voc_list))
+                    in_val = [name.split(".")[0] in val_names for name in images]
+                    images = [name for name, val in zip(images, in_val, strict=True) if val == (subset == "val")]
+                jobs.extend((subset, database, cls, name) for name in images)
+    return jobs
+
+
+def build_pascal3d(root, *, classes=tables.PASCAL3D_CLASSES, progress=None):
+    """Pascal3D+ table from RAW_ROOT (Images/, Annotations/, PASCAL/VOCdevkit/) -> (table, counts).
+
+    As the reference: train = every ImageNet image of each class (Pascal3D+'s imagenet_val list is not
+    applied) plus the PASCAL images outside VOC2012 ImageSets/Main/<cls>_val.txt; val = the PASCAL images
+    in that list. Per image, the objects of the folder's class; `object` is the index in record.objects.
+    Fine azimuth/elevation, else the coarse ones; objects whose azimuth, elevation and theta are all 0
+    are skipped (unannotated viewpoint; the reference compares their text to "0"). has_keypoints = 1
+    when the object has named anchors. counts: images, rows, skipped_<reason>.
+    """
+    jobs = _pascal3d_jobs(root, classes)
+    collector = _Collector(len(jobs), progress)
+    for subset, database, cls, image in jobs:
+        im_name = image.split(".")[0]
+        folder = f"{cls}_{database}"
+        mat_path = os.path.join(root, "Annotations", folder, f"{im_name}.mat")
+        if not os.path.exists(mat_path):
+            raise BuildError(f"{mat_path}: annotation of image Images/{folder}/{image} is missing")
+        record = _load_record(mat_path)
+        for index, obj in enumerate(_objects(record, mat_path)):
+            if _text(_field(obj, "class")) != cls:
+                continue
+            where = f"{mat_path}: object {index}"
+            viewpoint = _substruct(_field(obj, "viewpoint"))
+            angles = None if viewpoint is None else _viewpoint_angles(viewpoint)
+            if angles is None:
+                collector.skip("no_viewpoint")
+                continue
+            if angles == (0.0, 0.0, 0.0):
+                collector.skip("zero_viewpoint")
+                continue
+            collector.add(
+                _object_row(
+                    obj,
+                    viewpoint,
+                    angles,
+                    where,
+                    source=database,
+                    subset=subset,
+                    cls_name=cls,
+                    im_name=im_name,
+                    index=index,
+                    has_keypoints=_pascal_has_keypoints(obj),
+                    im_path=f"Images/{folder}/{image}",
+                )
+            )
+        collector.image_done()
+    return collector.result()
+
+
+# ----------------------------------------------------------------------------------------------
+# ObjectNet3D
+
+OBJECTNET3D_SUBSETS = ("train", "val", "test")
+
+
+def build_objectnet3d(root, *, progress=None):
+    """ObjectNet3D table from RAW_ROOT (Image_sets/{train,val,test}.txt, Annotations/*.mat, Images/*.JPEG).
+
+    As the reference: every object of every listed image, source "object3d", set from the list it is in;
+    images without an annotation file are skipped (counted as skipped_missing_annotation); fine viewpoint,
+    else coarse; azimuth stored as annotated (select() wraps it to [0, 360)); has_keypoints = 1 when the
+    object has a non-empty `anchors` field. Returns (table, counts).
+    """
+    jobs = []
+    for subset in OBJECTNET3D_SUBSETS:
+        names = _read_list(os.path.join(root, "Image_sets", f"{subset}.txt"))
+        jobs.extend((subset, name) for name in names)
+    collector = _Collector(len(jobs), progress)
+    for subset, im_name in jobs:
+        mat_path = os.path.join(root, "Annotations", f"{im_name}.mat")
+        if not os.path.exists(mat_path):
+            collector.skip("missing_annotation")
+            collector.image_done()
+            continue
+        record = _load_record(mat_path)
+        for index, obj in enumerate(_objects(record, mat_path)):
+            where = f"{mat_path}: object {index}"
+            viewpoint = _substruct(_field(obj, "viewpoint"))
+            angles = None if viewpoint is None else _viewpoint_angles(viewpoint)
+            if angles is None:
+                collector.skip("no_viewpoint")
+                continue
+            collector.add(
+                _object_row(
+                    obj,
+                    viewpoint,
+                    angles,
+                    where,
+                    source=tables.OBJECTNET3D_SOURCE,
+                    subset=subset,
+                    cls_name=_text(_field(obj, "class")),
+                    im_name=im_name,
+                    index=index,
+                    has_keypoints=_objectnet3d_has_keypoints(obj),
+                    im_path=f"Images/{im_name}.JPEG",
+                )
+            )
+        collector.image_done()
+    return collector.result()
+
+
+# ----------------------------------------------------------------------------------------------
+# Pix3D
+
+
+def pix3d_azimuth_elevation(cam_position):
+    """(azimuth, elevation) in degrees of a Pix3D camera position (x, y, z), the reference's quadrant rules.
+
+    elevation = atan(y / sqrt(x² + z²)) (±90 when x = z = 0). With x' = -x: z = 0 gives 90 (x' <= 0) or
+    270; otherwise t = atan(x'/z) gives t (x' <= 0, z < 0), 360 + t (x' > 0, z < 0) or 180 + t (z > 0).
+    The result is then mirrored: azimuth = (360 - that) mod 360, in [0, 360).
+    """
+    x, y, z = (float(v) for v in cam_position)
+    elevation = math.degrees(math.atan2(y, math.hypot(x, z)))
+    x = -x
+    if z == 0.0:
+        azimuth = 90.0 if x <= 0 else 270.0
+    else:
+        azimuth = math.degrees(math.atan(x / z))
+        if z > 0:
+            azimuth += 180.0
+        elif x > 0:
+            azimuth += 360.0
+    return (360.0 - azimuth) % 360.0, elevation
+
+
+def _pix3d_row(entry: dict, where: str):
+    try:
+        azimuth, elevation = pix3d_azimuth_elevation(entry["cam_position"])
+        left, upper, right, lower = (float(v) for v in entry["bbox"])
+        return {
+            "source": str(entry["img_source"]),
+            "set": "val",
+            "cls_name": str(entry["category"]),
+            "im_name": str(entry["img"]),
+            "object": 0,
+            "cad_index": str(entry["model"]),
+            "truncated": int(bool(entry["truncated"])),
+            "occluded": int(bool(entry["occluded"]) or bool(entry["slightly_occluded"])),
+            "difficult": 0,
+            "azimuth": azimuth,
+            "elevation": elevation,
+            "inplane_rotation": -math.degrees(float(entry["inplane_rotation"])),
+            "left": left,
+            "upper": upper,
+            "right": right,
+            "lower": lower,
+            "has_keypoints": 1,
+            "distance": 0.0,
+            "im_path": str(entry["img"]),
+        }
+    except KeyError as error:
+        raise BuildError(f"{where}: missing key {error}") from None
+    except (TypeError, ValueError) as error:
+        raise BuildError(f"{where}: bad value: {error}") from None
+
+
+def build_pix3d(root, *, progress=None):
+    """Pix3D table from RAW_ROOT/pix3d.json -> (table, counts). Every entry is a "val" row (test only).
+
+    As the reference: source = img_source, im_name = im_path = img, cad_index = model, occluded =
+    occluded or slightly_occluded, azimuth/elevation from cam_position (`pix3d_azimuth_elevation`),
+    in-plane = -inplane_rotation converted from radians to degrees, has_keypoints 1, distance 0.
+    """
+    path = os.path.join(root, "pix3d.json")
+    try:
+        with open(path, encoding="utf-8") as handle:
+            entries = json.load(handle)
+    except (OSError, ValueError) as error:
+        raise BuildError(f"{path}: cannot read Pix3D annotations: {error}") from error
+    if not isinstance(entries, list):
+        raise BuildError(f"{path}: expected a JSON list of annotations")
+    collector = _Collector(len(entries), progress)
+    for index, entry in enumerate(entries):
+        if not isinstance(entry, dict):
+            raise BuildError(f"{path}: entry {index} is not an object")
+        collector.add(_pix3d_row(entry, f"{path}: entry {index} ({entry.get('img', '?')})"))
+        collector.image_done()
+    return collector.result()
+
+
+BUILDERS = {"pascal3d": build_pascal3d, "objectnet3d": build_objectnet3d, "pix3d": build_pix3d}
+
+
+# ----------------------------------------------------------------------------------------------
+# Command line
+
+
+def _progress_printer(name: str, every_s: float = 1.0):
+    """progress(done, total, rows) callback printing images/s, rows/s and ETA to stderr about every second."""
+    start = time.monotonic()
+    last = [start]
+
+    def report(done: int, total: int, rows: int) -> None:
+        now = time.monotonic()
+        if now - last[0] < every_s and done != total:
+            return
+        last[0] = now
+        elapsed = max(now - start, 1e-9)
+        rate = done / elapsed
+        eta = (total - done) / rate if rate > 0 else math.inf
+        stream = sys.stderr
+        stream.write(
+            f"\r{name}: {done}/{total} images, {rows} rows, {rate:.0f} images/s, {rows / elapsed:.0f} rows/s, "
+            f"ETA {eta:.0f} s"
+        )
+        if done == total:
+            stream.write("\n")
+        stream.flush()
+
+    return report
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m pcjax.data.build", description=__doc__.split("\n")[0])
+    parser.add_argument("dataset", choices=DATASETS)
+    parser.add_argument("raw_root", help="folder of the raw download (im_path values are relative to it)")
+    parser.add_argument("--out", help="CSV to write (default RAW_ROOT/<Dataset>.csv)")
+    parser.add_argument("--check-images", action="store_true", help="also check that images exist and hold the boxes")
+    args = parser.parse_args(argv)
+    out = args.out or os.path.join(args.raw_root, DEFAULT_CSV_NAMES[args.dataset])
+    try:
+        table, counts = BUILDERS[args.dataset](args.raw_root, progress=_progress_printer(args.dataset))
+        tables.write_table(out, table)
+    except (BuildError, tables.TableError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    print(f"wrote {out}: " + ", ".join(f"{key} {value}" for key, value in counts.items()))
+    if args.check_images:
+        problems = tables.validate_images(table, args.raw_root, out)
+        for message in problems[:20]:
+            print(message, file=sys.stderr)
+        if problems:
+            print(f"{len(problems)} image problems (first 20 shown)", file=sys.stderr)
+            return 1
+        print("images: all present, all boxes inside")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
