@@ -333,3 +333,15 @@ def test_validate_images_reports_missing_images_and_outside_boxes(tmp_path):
     assert "width 60 and height 40" in problems[0]
     assert problems[1].startswith("ann.csv: row 3 (line 4): box (-1, 0, 20, 20) outside")
     assert problems[2].startswith("ann.csv: row 4 (line 5): image") and "missing or unreadable" in problems[2]
+
+
+def test_line_numbers_follow_multiline_cells_and_blank_lines(tmp_path):
+    path = tmp_path / "lines.csv"
+    rows = [
+        [valid_record(im_name="two\nlines")[c] for c in tables.COLUMNS],
+        [],
+        [valid_record(azimuth="x")[c] for c in tables.COLUMNS],
+    ]
+    write_csv(path, tables.COLUMNS, rows)
+    with pytest.raises(tables.TableError, match=r"lines.csv: row 2 \(line 5\): column 'azimuth' is not a number"):
+        tables.read_table(path)

@@ -81,77 +81,99 @@ def boxes_of(table):
     return np.stack([table[name].astype(np.float64) for name in BOX_COLUMNS], axis=1)
 
 
-def _where(path, row: int) -> str:
-    """Location text for data row `row` (1-based; the CSV header is line 1)."""
-    return f"{path}: row {row} (line {row + 1})"
+def _where(path, row: int, line: int | None = None) -> str:
+    """Location text for data row `row` (1-based) at CSV line `line` (default row + 1: one header line)."""
+    return f"{path}: row {row} (line {row + 1 if line is None else line})"
 
 
-def _parse_float(text: str, path, row: int, column: str) -> float:
+def _parse_float(text: str, where: str, column: str) -> float:
     if text.strip() == "" and column in _OPTIONAL_FLOAT_COLUMNS:
         return math.nan
     try:
-        value = float(text)
+        return float(text)
     except ValueError:
-        raise TableError(f"{_where(path, row)}: column {column!r} is not a number: {text!r}") from None
-    if column not in _OPTIONAL_FLOAT_COLUMNS and not math.isfinite(value):
-        raise TableError(f"{_where(path, row)}: column {column!r} is not finite: {text!r}")
-    return value
+        raise TableError(f"{where}: column {column!r} is not a number: {text!r}") from None
 
 
-def _parse_int(text: str, path, row: int, column: str) -> int:
+def _parse_int(text: str, where: str, column: str) -> int:
     word = text.strip()
     if word.lower() in _BOOL_WORDS:
         return _BOOL_WORDS[word.lower()]
     try:
         value = float(word)
     except ValueError:
-        raise TableError(f"{_where(path, row)}: column {column!r} is not an integer: {text!r}") from None
+        raise TableError(f"{where}: column {column!r} is not an integer: {text!r}") from None
     if not value.is_integer():
-        raise TableError(f"{_where(path, row)}: column {column!r} is not an integer: {text!r}")
+        raise TableError(f"{where}: column {column!r} is not an integer: {text!r}")
     return int(value)
 
 
-def _check_path(im_path: str, path, row: int) -> None:
+def _path_problem(im_path: str):
+    """Why `im_path` is not a path inside the dataset root, or None."""
     if im_path == "":
-        raise TableError(f"{_where(path, row)}: empty im_path")
+        return "empty im_path"
     normalized = im_path.replace("\\", "/")
     if os.path.isabs(im_path) or normalized.startswith("/") or (len(normalized) > 1 and normalized[1] == ":"):
-        raise TableError(f"{_where(path, row)}: im_path must be relative to the dataset root: {im_path!r}")
+        return f"im_path must be relative to the dataset root: {im_path!r}"
     if ".." in normalized.split("/"):
-        raise TableError(f"{_where(path, row)}: im_path escapes the dataset root: {im_path!r}")
+        return f"im_path escapes the dataset root: {im_path!r}"
+    return None
 
 
-def _check_row(values: dict, path, row: int) -> None:
-    for column, (low, high) in ANGLE_RANGES.items():
-        value = values[column]
-        if not (low - _RANGE_TOLERANCE <= value <= high + _RANGE_TOLERANCE):
-            raise TableError(f"{_where(path, row)}: {column} = {value} outside [{low}, {high}] degrees")
-    if values["right"] <= values["left"]:
-        raise TableError(f"{_where(path, row)}: box right ({values['right']}) <= left ({values['left']})")
-    if values["lower"] <= values["upper"]:
-        raise TableError(f"{_where(path, row)}: box lower ({values['lower']}) <= upper ({values['upper']})")
-    _check_path(values["im_path"], path, row)
+def _numeric_column(texts: list, name: str, path, lines: list):
+    """Column of CSV cells -> float64 / int64 array; vectorised, with a per-cell pass to name a bad cell."""
+    dtype = np.float64 if name in FLOAT_COLUMNS else np.int64
+    try:
+        return np.array(texts, dtype=dtype)
+    except (ValueError, OverflowError):
+        parse = _parse_float if dtype is np.float64 else _parse_int
+        return np.array(
+            [parse(text, _where(path, row, lines[row - 1]), name) for row, text in enumerate(texts, start=1)],
+            dtype=dtype,
+        )
 
 
-def parse_rows(records, path="<table>"):
-    """Table from an iterable of {column: text} mappings, validated (errors name `path` and row)."""
-    columns = {name: [] for name in COLUMNS}
-    for row, record in enumerate(records, start=1):
-        values = {}
-        for name in COLUMNS:
-            text = record[name]
-            if text is None:
-                raise TableError(f"{_where(path, row)}: missing value for column {name!r}")
-            if name in FLOAT_COLUMNS:
-                values[name] = _parse_float(text, path, row, name)
-            elif name in INT_COLUMNS:
-                values[name] = _parse_int(text, path, row, name)
-            else:
-                values[name] = text
-        _check_row(values, path, row)
-        for name in COLUMNS:
-            columns[name].append(values[name])
-    return from_columns(columns)
+def _first_bad_row(bad) -> int | None:
+    rows = np.flatnonzero(bad)
+    return int(rows[0]) + 1 if len(rows) else None
+
+
+def _check_table(table, texts: dict, path, lines: list) -> None:
+    """Row-level checks of a parsed table; raises TableError naming the first bad row."""
+
+    def fail(row: int, message: str):
+        raise TableError(f"{_where(path, row, lines[row - 1])}: {message}")
+
+    for name in FLOAT_COLUMNS:
+        if name not in _OPTIONAL_FLOAT_COLUMNS and (row := _first_bad_row(~np.isfinite(table[name]))):
+            fail(row, f"column {name!r} is not finite: {texts[name][row - 1]!r}")
+    for name, (low, high) in ANGLE_RANGES.items():
+        values = table[name]
+        if row := _first_bad_row((values < low - _RANGE_TOLERANCE) | (values > high + _RANGE_TOLERANCE)):
+            fail(row, f"{name} = {values[row - 1]} outside [{low}, {high}] degrees")
+    for far, near in (("right", "left"), ("lower", "upper")):
+        if row := _first_bad_row(table[far] <= table[near]):
+            fail(row, f"box {far} ({table[far][row - 1]}) <= {near} ({table[near][row - 1]})")
+    for row, im_path in enumerate(texts["im_path"], start=1):
+        if problem := _path_problem(im_path):
+            fail(row, problem)
+
+
+def parse_columns(texts: dict, path="<table>", lines=None):
+    """Validated table from {column: list of CSV cell texts}; errors name `path`, the row and its line.
+
+    lines: CSV line number of each row (default row + 1).
+    """
+    n = len(texts["im_path"])
+    lines = list(range(2, n + 2)) if lines is None else lines
+    table = {}
+    for name in COLUMNS:
+        if name in STRING_COLUMNS:
+            table[name] = np.array(texts[name], dtype=str) if n else np.zeros(0, dtype="<U1")
+        else:
+            table[name] = _numeric_column(texts[name], name, path, lines)
+    _check_table(table, texts, path, lines)
+    return table
 
 
 def from_columns(columns: dict):
@@ -184,12 +206,24 @@ def read_table(path, root=None):
     except OSError as error:
         raise TableError(f"{path}: cannot open annotation table: {error}") from error
     with handle:
-        reader = csv.DictReader(handle)
-        header = reader.fieldnames or []
+        reader = csv.reader(handle)
+        header = next(reader, [])
         missing = [name for name in COLUMNS if name not in header]
         if missing:
             raise TableError(f"{path}: line 1 (header): missing columns {missing}")
-        return parse_rows(reader, path)
+        positions = {name: header.index(name) for name in COLUMNS}
+        width = max(positions.values()) + 1
+        rows, lines = [], []
+        for cells in reader:
+            if not cells:
+                continue
+            rows.append(cells)
+            lines.append(reader.line_num)
+            if len(cells) < width:
+                absent = min((p, name) for name, p in positions.items() if p >= len(cells))[1]
+                raise TableError(f"{_where(path, len(rows), reader.line_num)}: missing value for column {absent!r}")
+    texts = {name: [cells[p] for cells in rows] for name, p in positions.items()}
+    return parse_columns(texts, path, lines)
 
 
 def write_table(path, table) -> None:
