@@ -112,6 +112,16 @@ def test_write_is_atomic_and_leaves_no_temp_file(tmp_path):
         tables.write_table(path, missing)
     assert path.read_bytes() == before
     assert os.listdir(tmp_path) == ["t.csv"]
+    umask = os.umask(0)
+    os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask  # a normal file, not a private temp file
+
+
+def test_reads_a_header_with_byte_order_mark(tmp_path):
+    path = tmp_path / "bom.csv"
+    write_csv(path, tables.COLUMNS, [[valid_record()[c] for c in tables.COLUMNS]])
+    path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())
+    assert tables.read_table(path)["source"].tolist() == ["pascal"]
 
 
 def test_reads_reference_style_cells(tmp_path):

@@ -13,7 +13,7 @@ evaluation filters (plus zero-shot / few-shot helpers); validate_images checks i
 import csv
 import math
 import os
-import tempfile
+import uuid
 
 import numpy as np
 
@@ -202,7 +202,7 @@ def read_table(path, root=None):
     if root is not None and not os.path.isdir(root):
         raise TableError(f"{path}: dataset root {root!r} is not a folder")
     try:
-        handle = open(path, newline="", encoding="utf-8")
+        handle = open(path, newline="", encoding="utf-8-sig")
     except OSError as error:
         raise TableError(f"{path}: cannot open annotation table: {error}") from error
     with handle:
@@ -235,11 +235,11 @@ def write_table(path, table) -> None:
     for name in COLUMNS:
         if len(table[name]) != n:
             raise TableError(f"{path}: column {name!r} has {len(table[name])} rows, expected {n}")
-    folder = os.path.dirname(os.path.abspath(path))
+    folder, name = os.path.split(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
-    fd, temp = tempfile.mkstemp(prefix=".tmp-", suffix=".csv", dir=folder)
+    temp = os.path.join(folder, f".{name}.tmp-{os.getpid()}-{uuid.uuid4().hex}")
     try:
-        with os.fdopen(fd, "w", newline="", encoding="utf-8") as handle:
+        with open(temp, "x", newline="", encoding="utf-8") as handle:
             writer = csv.writer(handle)
             writer.writerow(COLUMNS)
             cells = [_format_column(name, table[name]) for name in COLUMNS]
