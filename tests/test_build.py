@@ -169,7 +169,7 @@ def test_pascal3d_errors_name_the_file(pascal_root):
         build.build_pascal3d(pascal_root, classes=("boat",))
 
 
-def test_bad_bbox_is_an_error_naming_file_and_object(tmp_path):
+def test_bad_fields_are_errors_naming_file_and_object(tmp_path):
     root = tmp_path / "O"
     (root / "Image_sets").mkdir(parents=True)
     for subset in build.OBJECTNET3D_SUBSETS:
@@ -179,6 +179,18 @@ def test_bad_bbox_is_an_error_naming_file_and_object(tmp_path):
     write_record(str(root / "Annotations" / "a.mat"), "a.JPEG", [obj])
     with pytest.raises(build.BuildError, match=r"a.mat: object 0: bbox must hold 4 finite numbers"):
         build.build_objectnet3d(root)
+    obj = mat_object("bed", [1, 2, 3, 4], viewpoint(1.0, 2.0, 3.0))
+    obj["difficult"] = EMPTY
+    write_record(str(root / "Annotations" / "a.mat"), "a.JPEG", [obj])
+    with pytest.raises(build.BuildError, match=r"a.mat: object 0: field 'difficult' must be an integer scalar"):
+        build.build_objectnet3d(root)
+
+
+@pytest.mark.parametrize("content", [b"x", b"not a MATLAB file " * 10])
+def test_unreadable_annotation_names_the_file(objectnet_root, content):
+    (objectnet_root / "Annotations" / "n03.mat").write_bytes(content)
+    with pytest.raises(build.BuildError, match=r"n03.mat: cannot read MATLAB annotation"):
+        build.build_objectnet3d(objectnet_root)
 
 
 @pytest.fixture

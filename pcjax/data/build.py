@@ -44,7 +44,7 @@ def _load_record(path):
 
     try:
         mat = scipy.io.loadmat(path)
-    except (OSError, ValueError, NotImplementedError) as error:
+    except (OSError, ValueError, NotImplementedError, scipy.io.matlab.MatReadError) as error:
         raise BuildError(f"{path}: cannot read MATLAB annotation: {error}") from error
     if "record" not in mat or mat["record"].size != 1:
         raise BuildError(f"{path}: no 1x1 'record' struct")
@@ -92,9 +92,9 @@ def _index_text(value) -> str:
 
 def _flag(value, where: str, name: str) -> int:
     item = _scalar(value)
-    if item is None:
-        raise BuildError(f"{where}: field {name!r} is missing or not a scalar")
-    return int(item)
+    if isinstance(item, (bool, int, float)) and float(item).is_integer():
+        return int(item)
+    raise BuildError(f"{where}: field {name!r} must be an integer scalar, got {item!r}")
 
 
 def _viewpoint_angles(viewpoint):
