@@ -85,6 +85,7 @@ def pose_nce(query, positive, rotations, tau=0.5, weighting="linear", axis_name=
     key_logits = jnp.matmul(query, keys.T, precision=jax.lax.Precision.HIGHEST) / tau
     distance = geodesic_distance(rotations[:, None], key_rotations[None, :]) / jnp.pi
     is_self = (first_index + jnp.arange(local_count))[:, None] == jnp.arange(keys.shape[0])[None, :]
-    negative_terms = _log_weights(distance, weighting, is_self) + key_logits
-    all_terms = jnp.concatenate([positive_logit[:, None], negative_terms], axis=-1)
-    return jnp.mean(jax.nn.logsumexp(all_terms, axis=-1) - positive_logit)
+    # -log(e^pos / (e^pos + Σ_k w_k e^{l_k})) = log(1 + Σ_k e^{log w_k + l_k - pos}): exactly 0 without negatives.
+    relative_terms = _log_weights(distance, weighting, is_self) + key_logits - positive_logit[:, None]
+    all_terms = jnp.concatenate([jnp.zeros((local_count, 1), jnp.float32), relative_terms], axis=-1)
+    return jnp.mean(jax.nn.logsumexp(all_terms, axis=-1))
