@@ -408,6 +408,13 @@ def paint_order(shape_mesh: Mesh, camera_position):
     return np.lexsort((-distance, in_front))
 
 
+def shaded_colours(shape_mesh: Mesh, azimuth_deg: float, elevation_deg: float):
+    """(F, 3) uint8 RGB face colours under the camera-fixed light (independent of the in-plane angle and distance)."""
+    camera_normals = shape_mesh.normals @ camera_rotation(azimuth_deg, elevation_deg).T
+    shade = _AMBIENT + _DIFFUSE * np.maximum(camera_normals @ _LIGHT_CAMERA, 0.0)
+    return np.clip(shape_mesh.colours * shade[:, None], 0, 255).round().astype(np.uint8)
+
+
 def render(
     shape: str,
     angles_deg,
@@ -444,9 +451,7 @@ def render(
 
     position = camera_centre(azimuth, elevation, distance)
     facing = np.einsum("fk,fk->f", shape_mesh.normals, position - shape_mesh.centres) > _EPS
-    camera_normals = shape_mesh.normals @ camera_rotation(azimuth, elevation).T
-    shade = _AMBIENT + _DIFFUSE * np.maximum(camera_normals @ _LIGHT_CAMERA, 0.0)
-    colours = np.clip(shape_mesh.colours * shade[:, None], 0, 255).round().astype(np.uint8).tolist()
+    colours = shaded_colours(shape_mesh, azimuth, elevation).tolist()
 
     for part in paint_order(shape_mesh, position):
         start, stop = shape_mesh.part_faces[part]
