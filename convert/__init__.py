@@ -1,0 +1,41 @@
+"""Torch checkpoints (MoCo v1/v2, torchvision ResNets, PoseContrast) to pcjax weights, and back.
+
+    params, state = convert.load_torch_checkpoint("moco_v2_800ep_pretrain.pth.tar")   # arch inferred
+    convert.save_torch_checkpoint("out.pth", params, state)                          # net_feat/net_vp or plain
+
+Command line: ``python -m convert SRC DST [--arch ARCH] [--verify]``. Needs torch; ``import pcjax`` does not.
+"""
+
+from convert.core import (
+    Conversion,
+    convert_to_safetensors,
+    load_torch_checkpoint,
+    read_torch_checkpoint,
+    read_weights,
+    save_torch_checkpoint,
+    torch_state_dicts,
+)
+from convert.errors import (
+    ArchitectureError,
+    ConversionError,
+    KeyMismatchError,
+    NotACheckpointError,
+    UnknownFormatError,
+    UnsafeCheckpointError,
+)
+
+__all__ = [
+    "ArchitectureError",
+    "Conversion",
+    "ConversionError",
+    "KeyMismatchError",
+    "NotACheckpointError",
+    "UnknownFormatError",
+    "UnsafeCheckpointError",
+    "convert_to_safetensors",
+    "load_torch_checkpoint",
+    "read_torch_checkpoint",
+    "read_weights",
+    "save_torch_checkpoint",
+    "torch_state_dicts",
+]

@@ -1,0 +1,193 @@
+"""Torch <-> JAX tensor layouts, and the tensors each architecture expects (read off pcjax's own init).
+
+A torch name ``layer1.0.conv1.weight`` is the JAX leaf ``params["encoder"]["layer1"]["0"]["conv1"]["weight"]``;
+batch-norm running statistics go to ``state``. Conv kernels OIHW <-> HWIO, linear weights (out, in) <-> (in, out);
+nothing else changes (no renaming, no dtype change).
+"""
+
+import functools
+import re
+
+import jax
+import numpy as np
+import torch
+
+from convert.errors import ArchitectureError, KeyMismatchError
+from pcjax import head as pc_head
+from pcjax import resnet as pc_resnet
+from pcjax.model import flatten, unflatten
+
+STATE_LEAVES = ("running_mean", "running_var", "num_batches_tracked")
+# Registration order of the torch modules (what torch's state_dict() follows), and of a module's tensors.
+_MODULE_RANK = {
+    name: rank
+    for rank, name in enumerate(
+        ("conv1", "bn1", "conv2", "bn2", "conv3", "bn3", "downsample", "layer1", "layer2", "layer3", "layer4")
+        + ("compress", "fc_cls_azi", "fc_cls_ele", "fc_cls_inp", "fc_reg_azi", "fc_reg_ele", "fc_reg_inp")
+    )
+}
+_LEAF_RANK = {
+    leaf: rank for rank, leaf in enumerate(("weight", "bias", "running_mean", "running_var", "num_batches_tracked"))
+}
+PARTS = ("encoder", "head")
+_BLOCK_KEY = re.compile(r"layer([1-4])\.(\d+)\.")
+
+
+def torch_to_jax(array: np.ndarray) -> np.ndarray:
+    """OIHW conv kernel -> HWIO, (out, in) linear weight -> (in, out), other arrays unchanged. A fresh copy."""
+    if array.ndim == 4:
+        array = array.transpose(2, 3, 1, 0)
+    elif array.ndim == 2:
+        array = array.T
+    return np.array(array, order="C", copy=True)
+
+
+def jax_to_torch(array: np.ndarray) -> np.ndarray:
+    """Inverse of torch_to_jax: HWIO -> OIHW, (in, out) -> (out, in). A fresh C-contiguous copy."""
+    if array.ndim == 4:
+        array = array.transpose(3, 2, 0, 1)
+    elif array.ndim == 2:
+        array = array.T
+    return np.array(array, order="C", copy=True)
+
+
+def _torch_shape(shape) -> tuple:
+    if len(shape) == 4:
+        return (shape[3], shape[2], shape[0], shape[1])
+    if len(shape) == 2:
+        return (shape[1], shape[0])
+    return tuple(shape)
+
+
+@functools.lru_cache(maxsize=16)
+def expected_layout(part: str, arch: str) -> dict:
+    """{torch name: ("params" | "state", torch shape)} of pcjax's encoder or head for ``arch``."""
+    if part == "encoder":
+        build = lambda: pc_resnet.init(jax.random.key(0), arch)
+    else:
+        build = lambda: pc_head.init(jax.random.key(0), pc_resnet.feature_dim(arch))
+    params, state = jax.eval_shape(build)
+    layout = {name: ("params", _torch_shape(leaf.shape)) for name, leaf in flatten(params).items()}
+    layout.update({name: ("state", _torch_shape(leaf.shape)) for name, leaf in flatten(state).items()})
+    return layout
+
+
+def describe_arch(arch: str) -> str:
+    block, depths = pc_resnet.ARCHS[arch]
+    return f"{arch} ({block} blocks {depths})"
+
+
+def infer_arch(names) -> tuple:
+    """(arch or None, description) from ResNet state_dict names: block type from conv3, depths from block indices."""
+    depths = [0, 0, 0, 0]
+    for name in names:
+        found = _BLOCK_KEY.match(str(name))
+        if found:
+            stage = int(found.group(1)) - 1
+            depths[stage] = max(depths[stage], int(found.group(2)) + 1)
+    block = "bottleneck" if any(re.fullmatch(r"layer\d\.\d+\.conv3\.weight", str(n)) for n in names) else "basic"
+    for arch, spec in pc_resnet.ARCHS.items():
+        if spec == (block, tuple(depths)):
+            return arch, describe_arch(arch)
+    return None, f"{block} blocks {tuple(depths)}"
+
+
+def resolve_arch(names, arch, path) -> str:
+    """The architecture to convert to: inferred from the names, checked against ``arch`` when given."""
+    if arch is not None and arch not in pc_resnet.ARCHS:
+        raise ArchitectureError(
+            f"{path}: unsupported architecture {arch!r}; choose one of {', '.join(pc_resnet.ARCHS)}"
+        )
+    inferred, found = infer_arch(names)
+    if arch is None and inferred is None:
+        choices = "; ".join(describe_arch(a) for a in pc_resnet.ARCHS)
+        raise ArchitectureError(
+            f"{path}: cannot tell the architecture: the file has {found}, which is none of {choices} "
+            "(pass arch= / --arch to check its tensors against one)"
+        )
+    if arch is not None and inferred is not None and inferred != arch:
+        raise ArchitectureError(f"{path}: the checkpoint holds a {describe_arch(inferred)}, not the requested {arch}")
+    return arch or inferred
+
+
+def check_part(sd: dict, layout: dict, where: str) -> tuple:
+    """(missing, unexpected, wrong) names, as the file spells them, of a torch state_dict against a layout."""
+    missing = [where + name for name in sorted(layout, key=_torch_sort_key) if name not in sd]
+    unexpected = [where + str(name) for name in sd if name not in layout]
+    wrong = []
+    for name, value in sd.items():
+        if name not in layout:
+            continue
+        if not isinstance(value, torch.Tensor):
+            wrong.append(f"{where}{name} (a {type(value).__name__}, not a tensor)")
+        elif tuple(value.shape) != layout[name][1]:
+            wrong.append(f"{where}{name} (shape {tuple(value.shape)}, expected {layout[name][1]})")
+    return missing, unexpected, wrong
+
+
+def fill_num_batches_tracked(sd: dict, layout: dict) -> bool:
+    """Add num_batches_tracked = 0 (as torch's BatchNorm does) when the file has none at all (torch < 0.4.1 files).
+
+    Returns whether it filled them; ``sd`` is changed in place.
+    """
+    wanted = [name for name in layout if name.endswith(".num_batches_tracked")]
+    if not wanted or any(name in sd for name in wanted):
+        return False
+    sd.update({name: torch.zeros((), dtype=torch.int64) for name in wanted})
+    return True
+
+
+def check_parts(parts: dict, layouts: dict, prefixes: dict, path, stray=()) -> None:
+    """Check every part against its layout; one KeyMismatchError listing every problem at once."""
+    missing, unexpected, wrong = [], [], list()
+    for part, sd in parts.items():
+        m, u, w = check_part(sd, layouts[part], prefixes.get(part, ""))
+        missing += m
+        unexpected += u
+        wrong += w
+    unexpected += list(stray)
+    if missing or unexpected or wrong:
+        raise KeyMismatchError(path, missing, unexpected, wrong)
+
+
+def torch_to_pytrees(parts: dict, layouts: dict) -> tuple:
+    """{part: torch state_dict} (checked) -> (params, state) nested dicts of numpy arrays in JAX layout."""
+    flat = {"params": {}, "state": {}}
+    for part, sd in parts.items():
+        for name, (group, _) in layouts[part].items():
+            flat[group][f"{part}.{name}"] = torch_to_jax(sd[name].detach().numpy())
+    return unflatten(flat["params"]), unflatten(flat["state"])
+
+
+def _torch_sort_key(name: str):
+    """Sort key putting names in torch's state_dict order (module registration order, numeric indices)."""
+    *modules, leaf = name.split(".")
+    module_key = tuple(
+        (0, int(p), "") if p.isdigit() else (1 + _MODULE_RANK.get(p, len(_MODULE_RANK)), 0, p) for p in modules
+    )
+    return module_key, _LEAF_RANK.get(leaf, len(_LEAF_RANK)), leaf
+
+
+def torch_order(sd: dict) -> dict:
+    """sd re-keyed in the order torch's state_dict() lists a torchvision ResNet / BaselineEstimator."""
+    return {name: sd[name] for name in sorted(sd, key=_torch_sort_key)}
+
+
+def pytrees_to_torch(params: dict, state: dict) -> dict:
+    """(params, state) in JAX layout -> {part: torch state_dict} for each part present ("encoder", "head").
+
+    Tensors are fresh CPU tensors in torch layout and dtype (num_batches_tracked int64, as torch keeps it).
+    """
+    parts = {}
+    for part in PARTS:
+        if part not in params:
+            continue
+        flat = {**flatten(params[part]), **flatten(state.get(part, {}))}
+        sd = {}
+        for name, value in flat.items():
+            array = jax_to_torch(np.asarray(value))
+            if name.endswith(".num_batches_tracked"):
+                array = array.astype(np.int64)
+            sd[name] = torch.from_numpy(array)
+        parts[part] = sd
+    return parts
