@@ -209,8 +209,9 @@ def test_rotate_labels():
 
 
 def test_gray_levels_match_pil():
-    image = random_image(np.random.default_rng(5), 64, 48)
-    np.testing.assert_array_equal(augment.gray_levels(image), np.asarray(Image.fromarray(image).convert("L")))
+    image = random_image(np.random.default_rng(5), 256, 256)
+    difference = augment.gray_levels(image).astype(int) - np.asarray(Image.fromarray(image).convert("L"))
+    assert np.abs(difference).max() <= 1 and (difference != 0).mean() < 1e-4  # rounding ties only
 
 
 @pytest.mark.parametrize("factor", [0.5, 0.77, 1.0, 1.31, 1.5])
@@ -227,7 +228,7 @@ def test_adjustments_match_pil_image_enhance(ours, theirs, factor):
     expected = np.asarray(theirs(Image.fromarray(image)).enhance(factor)).astype(int)
     got = ours(image, factor).astype(int)
     assert np.abs(got - expected).max() <= 1
-    assert (got != expected).mean() < 1e-3
+    assert (got != expected).mean() < 1e-3  # OpenCV float rounding at integer ties: ~1e-4 of the pixels
 
 
 def numpy_color_jitter(image, rng, strength=0.5, p=0.8):
@@ -245,14 +246,18 @@ def numpy_color_jitter(image, rng, strength=0.5, p=0.8):
 
 
 def test_color_jitter_matches_numpy_formula_and_rng():
+    """Same draws, same result up to float rounding: off by one level on ~1e-4 of the pixels per operation, which a
+    later factor <= 1.5 can stretch to two."""
     rng = np.random.default_rng(6)
-    applied = 0
+    applied, mismatches = 0, []
     for trial in range(40):
         image = random_image(rng, 24, 30)
         got = augment.color_jitter(image, np.random.default_rng(trial)).astype(int)
         expected = numpy_color_jitter(image, np.random.default_rng(trial)).astype(int)
-        assert np.abs(got - expected).max() <= 1
+        assert np.abs(got - expected).max() <= 2
+        mismatches.append((got != expected).mean())
         applied += int((got != image).any())
+    assert np.mean(mismatches) < 2e-3
     assert 25 <= applied <= 39  # p = 0.8 of 40
 
 
@@ -355,3 +360,17 @@ def test_appearance_jitter_deterministic_from_seed():
     c = augment.appearance_jitter(image, np.random.default_rng(100))
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
+
+
+def test_appearance_jitter_is_the_composition_of_its_parts():
+    """Fused normalisation + lighting equals jitter -> grayscale -> normalize -> lighting_noise with the same draws."""
+    image = random_image(np.random.default_rng(16), 40, 40)
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        expected = augment.lighting_noise(
+            augment.normalize(augment.random_grayscale(augment.color_jitter(image, rng), rng)), rng
+        )
+        out = np.empty((40, 40, 3), np.float32)
+        got = augment.appearance_jitter(image, np.random.default_rng(seed), out=out)
+        np.testing.assert_allclose(got, expected, atol=1e-5)
+        np.testing.assert_array_equal(out, got)

@@ -182,7 +182,7 @@ def test_rotation_sign_is_drawn_both_ways(dataset):
 
 def test_flipped_view_mirrors_the_original_crop(dataset, monkeypatch):
     """Without appearance jitter, the flipped view is the mirror of the original (up to one padding column)."""
-    monkeypatch.setattr(augment, "appearance_jitter", lambda image, rng: augment.normalize(image))
+    monkeypatch.setattr(augment, "appearance_jitter", lambda image, rng, out=None: augment.normalize(image, out=out))
     batch = next(iter(train(dataset)))
     for original, flipped in zip(batch["original"], batch["flipped"], strict=True):
         mirrored = flipped[:, ::-1]

@@ -33,8 +33,12 @@ IMAGENET_EIGVEC = np.array(
 # The reference blurs only objects whose ground-truth box has both sides larger than this (pixels).
 BLUR_MIN_BOX_SIDE = 224
 
-_NORMALIZE_SCALE = (1.0 / (255.0 * IMAGENET_STD)).astype(np.float32)
-_NORMALIZE_OFFSET = (-IMAGENET_MEAN / IMAGENET_STD).astype(np.float32)
+_PIL_GRAY_MATRIX = np.array([[19595.0, 38470.0, 7471.0]]) / 65536.0
+_TRUNCATE = -0.5 + 1e-4
+# Per-channel affine map of cv2.transform: [x, 1] -> x / (255 std) - mean / std.
+_NORMALIZE_MATRIX = np.concatenate(
+    [np.diag(1.0 / (255.0 * IMAGENET_STD.astype(np.float64))), (-IMAGENET_MEAN / IMAGENET_STD)[:, None]], axis=1
+)
 
 
 def _pixel_box(box):
@@ -104,15 +108,14 @@ def resize_pad(image, size: int):
 
     Downscaling uses area averaging (antialiased, like PIL's bilinear resize), upscaling bilinear interpolation.
     """
-    height, width = image.shape[:2]
+    height, width, channels = image.shape[0], image.shape[1], image.shape[2:]
     new_height, new_width = resized_shape(height, width, size)
     if (new_height, new_width) != (height, width):
         shrink = new_height < height or new_width < width
         image = cv2.resize(image, (new_width, new_height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
     top, bottom, left, right = pad_amounts(new_height, new_width, size)
-    out = np.zeros((size, size, *image.shape[2:]), dtype=image.dtype)
-    out[top : size - bottom, left : size - right] = image.reshape(new_height, new_width, *image.shape[2:])
-    return out
+    padded = cv2.copyMakeBorder(np.ascontiguousarray(image), top, bottom, left, right, cv2.BORDER_CONSTANT, value=0)
+    return padded.reshape(size, size, *channels)
 
 
 def hflip(image, angles_deg):
@@ -144,33 +147,33 @@ def rotate(image, angles_deg, phi_deg: float):
 
 
 def gray_levels(image):
-    """(H, W, 3) RGB uint8 -> (H, W) uint8 luminance, PIL's "L" conversion (ITU-R 601-2, rounded)."""
-    rgb = image.astype(np.uint32)
-    return ((rgb[..., 0] * 19595 + rgb[..., 1] * 38470 + rgb[..., 2] * 7471 + 0x8000) >> 16).astype(np.uint8)
+    """(H, W, 3) RGB uint8 -> (H, W) uint8 luminance, PIL's "L" conversion (R·19595 + G·38470 + B·7471) / 2¹⁶
+    rounded (OpenCV's rounding differs by one level on about 1e-5 of the colours, at exact ties)."""
+    return cv2.transform(np.ascontiguousarray(image), _PIL_GRAY_MATRIX)
 
 
 def _blend(degenerate, image, factor: float):
-    """PIL's Image.blend(degenerate, image, factor) for uint8: degenerate + factor·(image - degenerate),
-    clipped to [0, 255] and truncated (float32 arithmetic)."""
-    degenerate = np.asarray(degenerate, dtype=np.float32)
-    out = degenerate + np.float32(factor) * (image.astype(np.float32) - degenerate)
-    return np.clip(out, 0.0, 255.0).astype(np.uint8)
+    """PIL's Image.blend(degenerate, image, factor) for uint8: degenerate + factor·(image - degenerate), clipped to
+    [0, 255] and truncated. degenerate: a number or an image like `image`."""
+    # OpenCV rounds to nearest: shifting by just under half a level turns that into PIL's truncation.
+    if np.ndim(degenerate) == 0:
+        return cv2.addWeighted(image, factor, image, 0.0, (1.0 - factor) * float(degenerate) + _TRUNCATE)
+    return cv2.addWeighted(image, factor, degenerate, 1.0 - factor, _TRUNCATE)
 
 
 def adjust_brightness(image, factor: float):
     """PIL ImageEnhance.Brightness: blend with black."""
-    return _blend(np.float32(0.0), image, factor)
+    return _blend(0.0, image, factor)
 
 
 def adjust_contrast(image, factor: float):
     """PIL ImageEnhance.Contrast: blend with the rounded mean gray level of the image."""
-    mean = int(gray_levels(image).mean() + 0.5)
-    return _blend(np.float32(mean), image, factor)
+    return _blend(int(cv2.mean(gray_levels(image))[0] + 0.5), image, factor)
 
 
 def adjust_saturation(image, factor: float):
     """PIL ImageEnhance.Color: blend with the image's own gray levels."""
-    return _blend(gray_levels(image)[..., None], image, factor)
+    return _blend(cv2.cvtColor(gray_levels(image), cv2.COLOR_GRAY2RGB), image, factor)
 
 
 _ADJUSTMENTS = (adjust_brightness, adjust_contrast, adjust_saturation)
@@ -196,7 +199,7 @@ def random_grayscale(image, rng, p=0.2):
     """With probability p, the image's "L" gray levels repeated on 3 channels (torchvision RandomGrayscale)."""
     if rng.random() >= p:
         return image
-    return np.repeat(gray_levels(image)[..., None], 3, axis=2)
+    return cv2.cvtColor(gray_levels(image), cv2.COLOR_GRAY2RGB)
 
 
 def blur_image(image, sigma: float):
@@ -214,25 +217,41 @@ def gaussian_blur(image, rng, p=0.5, max_sigma=4):
     return blur_image(image, int(rng.integers(1, max_sigma + 1)))
 
 
-def normalize(image_uint8):
-    """(..., 3) uint8 RGB -> float32 (x / 255 - IMAGENET_MEAN) / IMAGENET_STD."""
-    return image_uint8.astype(np.float32) * _NORMALIZE_SCALE + _NORMALIZE_OFFSET
+def _normalize_into(image_uint8, shift, out=None):
+    """(H, W, 3) uint8 -> float32 (x / 255 - mean) / std + shift (3,) per channel, written into out if given."""
+    matrix = _NORMALIZE_MATRIX.copy()
+    matrix[:, 3] += shift
+    pixels = np.ascontiguousarray(image_uint8).astype(np.float32)
+    if out is None:
+        return cv2.transform(pixels, matrix)
+    cv2.transform(pixels, matrix, dst=out)
+    return out
+
+
+def normalize(image_uint8, out=None):
+    """(H, W, 3) uint8 RGB -> float32 (x / 255 - IMAGENET_MEAN) / IMAGENET_STD (written into out if given)."""
+    return _normalize_into(image_uint8, np.zeros(3), out)
+
+
+def lighting_shift(rng, std=0.1):
+    """(3,) float64 PCA lighting offset of the normalised channels: eigvec · (alpha ⊙ eigval), alpha ~ N(0, std²)."""
+    alpha = rng.normal(0.0, std, size=3)
+    return IMAGENET_EIGVEC @ (alpha * IMAGENET_EIGVAL)
 
 
 def lighting_noise(image_f32, rng, std=0.1):
-    """PCA lighting noise on a normalised image: adds eigvec · (alpha ⊙ eigval) per channel, alpha ~ N(0, std²)."""
-    alpha = rng.normal(0.0, std, size=3)
-    shift = IMAGENET_EIGVEC @ (alpha * IMAGENET_EIGVAL)
-    return image_f32 + shift.astype(np.float32)
+    """PCA lighting noise on a normalised image: adds `lighting_shift` to each channel."""
+    return image_f32 + lighting_shift(rng, std).astype(np.float32)
 
 
-def appearance_jitter(image_uint8, rng):
+def appearance_jitter(image_uint8, rng, out=None):
     """The reference's pose-invariant transform of a resized-and-padded view -> normalised float32 image.
 
-    Colour jitter (p = 0.8), grayscale (p = 0.2), ImageNet normalisation, PCA lighting noise (std 0.1).
+    Colour jitter (p = 0.8), grayscale (p = 0.2), ImageNet normalisation, PCA lighting noise (std 0.1); the last
+    two fused in one pass. Written into out ((H, W, 3) float32) if given.
     """
     image = random_grayscale(color_jitter(image_uint8, rng), rng)
-    return lighting_noise(normalize(image), rng)
+    return _normalize_into(image, lighting_shift(rng), out)
 
 
 def preprocess_crop(image_rgb_uint8, box_xyxy, size=224):

@@ -35,10 +35,10 @@ def load_image(path):
         data = np.fromfile(path, dtype=np.uint8)
     except OSError as error:
         raise BadImageError(path, f"cannot read image ({error.strerror or error})") from None
-    image = cv2.imdecode(data, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION) if data.size else None
+    image = cv2.imdecode(data, cv2.IMREAD_COLOR_RGB | cv2.IMREAD_IGNORE_ORIENTATION) if data.size else None
     if image is None:
         raise BadImageError(path, "cannot decode image")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    return image
 
 
 def steps_per_epoch(num_rows: int, batch_size: int) -> int:
@@ -56,7 +56,7 @@ def sample_rng(seed: int, epoch: int, row: int, attempt: int = 0):
     return np.random.default_rng([seed, epoch, row, attempt, _SAMPLE_STREAM])
 
 
-def train_views(image, box, angles_deg, rng, *, image_size=224, flip=True, rot_deg=15.0):
+def train_views(image, box, angles_deg, rng, *, image_size=224, flip=True, rot_deg=15.0, out=None):
     """The reference's training views of one object -> dict of (S, S, 3) float32 normalised images + labels.
 
     "original": box-jittered crop of the image, blurred first when both box sides exceed
@@ -64,6 +64,7 @@ def train_views(image, box, angles_deg, rng, *, image_size=224, flip=True, rot_d
     image; "flipped" (if flip) and "rotated" (if rot_deg) are made from the original's crop, rotated by ±rot_deg
     (sign drawn with probability 1/2). Each view is resized-and-padded then gets its own `augment.appearance_jitter`.
     Labels "angles_original", "angles_flipped", "angles_rotated": (3,) float64 degrees.
+    out: optional dict of (S, S, 3) float32 arrays the views are written into (e.g. slots of a batch).
     """
     angles = np.asarray(angles_deg, dtype=np.float64)
     hw = image.shape[:2]
@@ -73,18 +74,19 @@ def train_views(image, box, angles_deg, rng, *, image_size=224, flip=True, rot_d
     query = augment.crop(source, augment.jitter_box(box, hw, rng))
     positive = augment.crop(image, augment.jitter_box(box, hw, rng))
 
-    def finish(view):
-        return augment.appearance_jitter(augment.resize_pad(view, image_size), rng)
+    def finish(view, name):
+        destination = None if out is None else out[name]
+        return augment.appearance_jitter(augment.resize_pad(view, image_size), rng, out=destination)
 
-    views = {"positive": finish(positive)}
+    views = {"positive": finish(positive, "positive")}
     if rot_deg:
         phi = rot_deg if rng.random() < 0.5 else -rot_deg
         rotated, views["angles_rotated"] = augment.rotate(query, angles, phi)
-        views["rotated"] = finish(rotated)
+        views["rotated"] = finish(rotated, "rotated")
     if flip:
         flipped, views["angles_flipped"] = augment.hflip(query, angles)
-        views["flipped"] = finish(flipped)
-    views["original"] = finish(query)
+        views["flipped"] = finish(flipped, "flipped")
+    views["original"] = finish(query, "original")
     views["angles_original"] = angles
     return views
 
@@ -260,9 +262,9 @@ def eval_batches(table, data_root, *, batch_size, image_size=224, flip=False, wo
 
     def fill(arrays, j, row):
         region = augment.crop(load_image(paths[row]), crop_boxes[row])
-        arrays["images"][j] = augment.normalize(augment.resize_pad(region, image_size))
+        augment.normalize(augment.resize_pad(region, image_size), out=arrays["images"][j])
         if flip:
-            arrays["images_flipped"][j] = augment.normalize(augment.resize_pad(cv2.flip(region, 1), image_size))
+            augment.normalize(augment.resize_pad(cv2.flip(region, 1), image_size), out=arrays["images_flipped"][j])
         arrays["angles"][j] = angles[row]
         arrays["index"][j] = row
 
