@@ -70,9 +70,9 @@ def pose_nce(query, positive, rotations, tau=0.5, weighting="linear", axis_name=
     """
     if weighting not in WEIGHTINGS:
         raise ValueError(f"pose_nce: unknown weighting {weighting!r}, expected one of {WEIGHTINGS}")
-    query = _normalize(query.astype(jnp.float32))
-    positive = _normalize(positive.astype(jnp.float32))
-    rotations = rotations.astype(jnp.float32)
+    query = _normalize(jnp.asarray(query, jnp.float32))
+    positive = _normalize(jnp.asarray(positive, jnp.float32))
+    rotations = jnp.asarray(rotations, jnp.float32)
     local_count = query.shape[0]
     if axis_name is None:
         keys, key_rotations, first_index = query, rotations, 0

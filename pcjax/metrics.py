@@ -4,9 +4,12 @@ Acc@θ is the fraction (not percent) of errors ≤ θ. The "mean" row is the unw
 "global" is computed over all instances together.
 """
 
+import jax
 import numpy as np
 
 from pcjax.geometry import rotation_error_deg
+
+_rotation_error_deg = jax.jit(rotation_error_deg)
 
 
 def _errors_array(errors_deg):
@@ -24,7 +27,8 @@ def _errors_array(errors_deg):
 
 def rotation_errors(pred_deg, gt_deg):
     """(N, 3) x2 Euler angles in degrees -> (N,) float64 numpy geodesic errors in degrees."""
-    return np.asarray(rotation_error_deg(np.asarray(pred_deg, np.float32), np.asarray(gt_deg, np.float32)), np.float64)
+    errors = _rotation_error_deg(np.asarray(pred_deg, np.float32), np.asarray(gt_deg, np.float32))
+    return np.asarray(errors, np.float64)
 
 
 def acc_at(errors_deg, theta_deg=30.0):

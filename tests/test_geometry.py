@@ -15,7 +15,9 @@ distance = jax.jit(geodesic_distance)
 PI_F32 = float(np.float32(np.pi))
 
 angle_triples = st.tuples(
-    st.floats(0.0, 360.0, exclude_max=True), st.floats(-90.0, 90.0), st.floats(-180.0, 180.0)
+    st.floats(0.0, 360.0, exclude_max=True, width=32),
+    st.floats(-90.0, 90.0, width=32),
+    st.floats(-180.0, 180.0, width=32),
 ).map(lambda t: np.asarray(t, np.float32))
 
 

@@ -16,7 +16,11 @@ decode = jax.jit(decode_bins)
 euler = jax.jit(euler_to_matrix)
 
 angle_rows = st.lists(
-    st.tuples(st.floats(0.0, 360.0, exclude_max=True), st.floats(-90.0, 90.0), st.floats(-180.0, 180.0)),
+    st.tuples(
+        st.floats(0.0, 360.0, exclude_max=True, width=32),
+        st.floats(-90.0, 90.0, width=32),
+        st.floats(-180.0, 180.0, width=32),
+    ),
     min_size=8,
     max_size=8,
 ).map(lambda rows: np.asarray(rows, np.float32))
