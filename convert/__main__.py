@@ -93,6 +93,9 @@ def main(argv=None) -> int:
     except ConversionError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except OSError as err:  # e.g. DST's folder is not writable
+        print(f"error: {err.filename or args.dst}: {err.strerror or err}", file=sys.stderr)
+        return 2
     if not args.verify:
         return 0
     from convert.verify import compare

@@ -101,7 +101,11 @@ def files(nets, tmp_path_factory):
             "__author__": "MOCO",
         },
         "torchvision": sd,
-        "torchvision-module": {f"module.{k}": v for k, v in sd.items()},
+        "torchvision-module": {  # DataParallel / SwAV style, with SwAV's projection head and prototypes
+            **{f"module.{k}": v for k, v in sd.items()},
+            "module.projection_head.0.weight": torch.randn(64, 512),
+            "module.prototypes.weight": torch.randn(30, 64),
+        },
         "posecontrast": {"epoch": 14, "net_feat": sd, "net_vp": head.state_dict()},
     }
     folder = tmp_path_factory.mktemp("checkpoints")
@@ -136,12 +140,14 @@ def test_every_format_gives_the_encoder_transposed_exactly(name, files, nets):
     encoder, head = nets
     conversion = convert.read_torch_checkpoint(files[name])
     assert conversion.format == FORMATS[name] and conversion.arch == "resnet18" and conversion.arch_inferred
-    # Every tensor of the file is either converted or deliberately dropped, and only projections, the MoCo key
-    # encoder and the queue are dropped.
+    # Every tensor of the file is either converted or deliberately dropped, and only classifiers / projections,
+    # the MoCo key encoder and the queue are dropped.
     kept = {conversion.prefix[part] + k for part, sd in conversion.torch.items() for k in sd}
     in_file = {n[:-1] for n in tensor_names(torch.load(files[name], weights_only=True))}
     assert kept | set(conversion.dropped) == in_file and not kept & set(conversion.dropped)
-    assert all(re.search(r"(^|\.)(fc\.|encoder_k\.|queue)", n) for n in conversion.dropped)
+    assert all(
+        re.search(r"(^|\.)(fc\.|encoder_k\.|queue|projection_head\.|prototypes\.)", n) for n in conversion.dropped
+    )
     assert any(".fc." in f".{n}" for n in conversion.dropped)
     parts = {"encoder": without_fc(encoder.state_dict())}
     if name == "posecontrast":
