@@ -62,7 +62,8 @@ class Mesh:
 
     vertices (V, 3); faces: tuple of int arrays (vertex indices, counter-clockwise seen from outside);
     normals (F, 3) outward unit normals; centres (F, 3) face centroids; colours (F, 3) RGB floats;
-    part_faces: tuple of (start, stop) face ranges per part; part_centres (P, 3);
+    part_faces: tuple of (start, stop) face ranges per part; part_vertex_starts (P,) first vertex of each part
+    (a part's vertices are contiguous); part_centres (P, 3);
     separators (P, P, 4): plane (n, c) with n·x ≥ c on part p's side and n·x ≤ c on part q's side.
     """
 
@@ -72,6 +73,7 @@ class Mesh:
     centres: np.ndarray
     colours: np.ndarray
     part_faces: tuple
+    part_vertex_starts: np.ndarray
     part_centres: np.ndarray
     separators: np.ndarray
 
@@ -387,6 +389,7 @@ def mesh(shape: str, variant: int = 0) -> Mesh:
         centres=np.array(centres),
         colours=np.array(colours),
         part_faces=tuple(ranges),
+        part_vertex_starts=np.cumsum([0] + [len(p.vertices) for p in parts[:-1]]),
         part_centres=np.array([p.vertices.mean(axis=0) for p in parts]),
         separators=separators,
     )
@@ -396,16 +399,30 @@ def mesh(shape: str, variant: int = 0) -> Mesh:
 # Rendering
 
 
-def paint_order(shape_mesh: Mesh, camera_position):
-    """Part indices far to near for a camera at `camera_position` (3,), from the pairwise separating planes.
+def paint_order(shape_mesh: Mesh, camera_position, pixels):
+    """Part indices far to near for a camera at `camera_position` (3,), vertices projected to `pixels` (V, 2).
 
-    A part is in front of another when the camera lies strictly on its side of their plane; parts are drawn by
-    increasing number of parts they are in front of (exact when that relation is transitive), ties farthest first.
+    Part p must be painted after part q when their screen bounding boxes overlap and the camera lies strictly on
+    p's side of their separating plane (then p may hide q, never the reverse). The order is a topological sort of
+    these constraints taking the farthest available part first; should the constraints form a cycle (possible in
+    principle with several mutually overlapping parts), the farthest remaining part goes next.
     """
     sides = shape_mesh.separators[..., :3] @ camera_position - shape_mesh.separators[..., 3]
-    in_front = (sides > _EPS).sum(axis=1)
-    distance = np.linalg.norm(shape_mesh.part_centres - camera_position, axis=1)
-    return np.lexsort((-distance, in_front))
+    low = np.minimum.reduceat(pixels, shape_mesh.part_vertex_starts, axis=0)
+    high = np.maximum.reduceat(pixels, shape_mesh.part_vertex_starts, axis=0)
+    overlap = np.all((low[:, None] <= high[None, :]) & (low[None, :] <= high[:, None]), axis=-1)
+    after = (sides > _EPS) & overlap  # after[p, q]: p painted after q
+    waiting = after.sum(axis=1)
+    far_first = np.argsort(-np.linalg.norm(shape_mesh.part_centres - camera_position, axis=1), kind="stable")
+    done = np.zeros(len(waiting), dtype=bool)
+    order = []
+    for _ in range(len(waiting)):
+        ready = far_first[(waiting[far_first] == 0) & ~done[far_first]]
+        part = ready[0] if len(ready) else far_first[~done[far_first]][0]
+        done[part] = True
+        order.append(part)
+        waiting -= after[:, part]
+    return order
 
 
 def shaded_colours(shape_mesh: Mesh, azimuth_deg: float, elevation_deg: float):
@@ -453,7 +470,7 @@ def render(
     facing = np.einsum("fk,fk->f", shape_mesh.normals, position - shape_mesh.centres) > _EPS
     colours = shaded_colours(shape_mesh, azimuth, elevation).tolist()
 
-    for part in paint_order(shape_mesh, position):
+    for part in paint_order(shape_mesh, position, pixels):
         start, stop = shape_mesh.part_faces[part]
         for f in range(start, stop):
             if facing[f]:
