@@ -1,7 +1,6 @@
 """Torch checkpoints -> pcjax (params, state) and weights files, and back."""
 
 import os
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -19,7 +18,6 @@ FORMAT_DESCRIPTIONS = {
     "posecontrast-moco": "PoseContrast repository's re-saved MoCo",
     "torchvision": "torchvision ResNet state_dict",
     "posecontrast": "PoseContrast training checkpoint (net_feat + net_vp)",
-    "pcjax": "pcjax safetensors weights",
 }
 _DROPPED_STEMS = ("fc", "projection_head", "prototypes", "encoder_k", "queue", "queue_ptr")
 
@@ -166,10 +164,3 @@ def summarize_dropped(names) -> str:
         stem = ".".join(parts[: cut + 1]) + (".*" if cut + 1 < len(parts) else "")
         stems[stem] = stems.get(stem, 0) + 1
     return ", ".join(f"{stem} ({count})" for stem, count in stems.items())
-
-
-def timed(function, *args, **kwargs):
-    """(result, seconds) of one call."""
-    start = time.perf_counter()
-    result = function(*args, **kwargs)
-    return result, time.perf_counter() - start
