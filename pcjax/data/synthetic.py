@@ -41,17 +41,19 @@ SCALE_RANGE = (0.45, 1.0)  # see render(): bounding-sphere radius scale·FILL_FR
 SMALL_INPLANE_STD_DEG = 8.0  # most in-plane rotations are small ...
 LARGE_INPLANE_FRACTION = 0.2  # ... the rest uniform in [-180, 180)
 JPEG_QUALITY = 90  # with full-resolution chroma (4:4:4): about 31 dB PSNR, 12 kB per 128x128 image
+_BACKGROUND_GRID = 4  # the gradient and blotches are drawn on a 4x4 grid and upsampled (bicubic)
+_NOISE_LEVELS = 12
 _DECIMALS = 4  # labels are rounded before rendering, so the CSV holds exactly the rendered pose
 
 
 def random_background(rng, size: int):
-    """(size, size, 3) uint8 RGB clutter: a colour gradient, blurred blobs, random shapes and lines, pixel noise."""
+    """(size, size, 3) uint8 RGB clutter: a colour gradient with blotches, random shapes and lines, pixel noise."""
     low, high = rng.uniform(0, 255, size=(2, 3))
     theta = rng.uniform(0.0, 2.0 * math.pi)
-    ramp = np.linspace(0.0, 1.0, size)
-    t = np.clip(0.5 + (ramp[None, :] - 0.5) * math.cos(theta) + (ramp[:, None] - 0.5) * math.sin(theta), 0, 1)
-    blobs = cv2.resize(rng.uniform(-60, 60, size=(4, 4, 3)), (size, size), interpolation=cv2.INTER_CUBIC)
-    image = np.clip(low + t[..., None] * (high - low) + blobs, 0, 255).astype(np.uint8)
+    grid = np.linspace(-0.5, 0.5, _BACKGROUND_GRID)
+    ramp = np.clip(0.5 + grid[None, :] * math.cos(theta) + grid[:, None] * math.sin(theta), 0.0, 1.0)
+    coarse = low + ramp[..., None] * (high - low) + rng.uniform(-60, 60, size=(_BACKGROUND_GRID, _BACKGROUND_GRID, 3))
+    image = cv2.resize(np.clip(coarse, 0, 255).astype(np.uint8), (size, size), interpolation=cv2.INTER_CUBIC)
     for _ in range(int(rng.integers(6, 18))):
         colour = rng.integers(0, 256, size=3).tolist()
         kind = int(rng.integers(4))
@@ -67,8 +69,8 @@ def random_background(rng, size: int):
         else:
             points = rng.integers(-size // 4, size + size // 4, size=(3, 2)).astype(np.int32)
             cv2.fillConvexPoly(image, points, colour)
-    noise = rng.integers(-12, 13, size=(size, size, 3), dtype=np.int16)
-    return np.clip(image.astype(np.int16) + noise, 0, 255).astype(np.uint8)
+    noise = rng.integers(0, 2 * _NOISE_LEVELS + 1, size=(size, size, 3), dtype=np.uint8)
+    return cv2.subtract(cv2.add(image, noise), (_NOISE_LEVELS,) * 3 + (0,))  # ±_NOISE_LEVELS, saturating
 
 
 def sample_inplane(rng) -> float:
@@ -88,7 +90,8 @@ def sample_scene(rng, size: int = 128):
     azimuth = float(rng.uniform(0.0, 360.0)) % 360.0
     elevation = float(rng.uniform(*ELEVATION_RANGE_DEG))
     angles = np.round(np.array([azimuth, elevation, sample_inplane(rng)]), _DECIMALS)
-    angles[0] %= 360.0
+    angles[0] %= 360.0  # rounding may reach 360 (or 180 for the in-plane angle): wrap back into the ranges
+    angles[2] = (angles[2] + 180.0) % 360.0 - 180.0
     distance = round(float(rng.uniform(*DISTANCE_RANGE)), _DECIMALS)
     scale = float(rng.uniform(*SCALE_RANGE))
     radius = scale * FILL_FRACTION * size
