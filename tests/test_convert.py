@@ -179,10 +179,10 @@ def test_features_and_head_outputs_match_torch(files, nets):
         assert max_rel(outputs[name], expected) < RTOL, name
 
 
-def test_predict_matches_the_reference_decoding(nets):
+def test_predict_matches_the_reference_decoding(files, nets):
     """pcjax.model.predict == (argmax bin + offset) · 15° of the torch outputs, mapped to dataset convention."""
     encoder, head = nets
-    params, state = expected_trees({"encoder": without_fc(encoder.state_dict()), "head": head.state_dict()})
+    params, state = convert.load_torch_checkpoint(files["posecontrast"])
     images = np.random.default_rng(1).standard_normal((16, 64, 64, 3), dtype=np.float32) * 3.0
     with torch.no_grad():
         torch_out = head(encoder.features(torch.from_numpy(images).permute(0, 3, 1, 2)))
@@ -422,11 +422,11 @@ def test_verify_is_small_for_a_good_conversion_and_catches_a_bad_one(files, nets
             max_rel(torch_reference.resnet_features(conversion.torch["encoder"], images), nets[0].features(images))
             < 1e-6
         )
-    good = compare(conversion.params, conversion.state, conversion.torch, size=32)
+    good = compare(conversion.params, conversion.state, conversion.torch, batch=3, size=64)
     assert sorted(good) == ["features", "head"] and max(good.values()) < RTOL
     conversion.state["encoder"]["layer3"]["0"]["bn2"]["running_var"] *= 1.5
     conversion.params["head"]["fc_reg_azi"]["weight"] = conversion.params["head"]["fc_reg_azi"]["weight"] * 1.01
-    bad = compare(conversion.params, conversion.state, conversion.torch, size=32)
+    bad = compare(conversion.params, conversion.state, conversion.torch, batch=3, size=64)
     assert bad["features"] > 1e-3 and bad["head"] > 1e-3
 
 
@@ -445,15 +445,12 @@ def test_command_line_converts_and_reports(files, tmp_path):
 
 
 def test_command_line_verify(files, tmp_path, capsys):
-    assert main([str(files["posecontrast"]), str(tmp_path / "v.safetensors"), "--verify", "--verify-size", "32"]) == 0
+    weights, verify = tmp_path / "v.safetensors", ["--verify", "--verify-batch", "3", "--verify-size", "64"]
+    assert main([str(files["posecontrast"]), str(weights), *verify]) == 0
     line = capsys.readouterr().out.strip().splitlines()[-1]
-    assert (
-        line.startswith("verify")
-        and "features" in line
-        and "head" in line
-        and line.endswith("-> ok (tolerance 0.0001)")
-    )
-    assert main([str(tmp_path / "v.safetensors"), str(tmp_path / "v.pth"), "--verify", "--verify-size", "32"]) == 0
+    assert line.startswith("verify") and "features" in line and "head" in line
+    assert line.endswith("-> ok (tolerance 0.0001)")
+    assert main([str(weights), str(tmp_path / "v.pth"), *verify]) == 0  # the reverse direction verifies too
     assert "-> ok" in capsys.readouterr().out
 
 
