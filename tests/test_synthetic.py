@@ -237,7 +237,8 @@ def test_scene_sampling_ranges():
     assert {s["shape"] for s in scenes} == set(synthetic.SHAPES)
     for s in scenes:
         radius = s["scale"] * rendering.FILL_FRACTION * size
-        assert radius <= s["center"][0] <= size - 1 - radius and radius <= s["center"][1] <= size - 1 - radius
+        for coordinate in s["center"]:
+            assert radius + 1 <= coordinate <= size - 2 - radius
 
 
 # ----------------------------------------------------------------------------------------------
@@ -343,6 +344,8 @@ def test_failure_leaves_no_partial_output(tmp_path, monkeypatch):
 def test_build_dataset_rejects_bad_arguments(tmp_path):
     with pytest.raises(ValueError, match="images"):
         synthetic.build_dataset(tmp_path / "a", images=0, seed=0)
+    with pytest.raises(ValueError, match="size"):
+        synthetic.build_dataset(tmp_path / "c", images=2, seed=0, size=16)
     with pytest.raises(ValueError, match="val_fraction"):
         synthetic.build_dataset(tmp_path / "b", images=2, seed=0, val_fraction=1.5)
 

@@ -35,6 +35,7 @@ __all__ = [
 
 UNSEEN_CLASSES = ("sofa", "stairs")  # one mirror-symmetric and one asymmetric class, each with a seen relative
 SOURCE = "synthetic"
+MIN_SIZE = 32  # image side in pixels: room for the largest object plus a one-pixel margin
 ELEVATION_RANGE_DEG = (-30.0, 65.0)
 DISTANCE_RANGE = (2.5, 8.0)  # camera distance in bounding radii
 SCALE_RANGE = (0.45, 1.0)  # see render(): bounding-sphere radius scale·FILL_FRACTION·size pixels
@@ -83,7 +84,7 @@ def sample_inplane(rng) -> float:
 def sample_scene(rng, size: int = 128):
     """Random scene -> dict shape, variant, angles (3,) degrees, distance, scale, center (x, y) pixels.
 
-    The object's bounding sphere lies inside the (size, size) image, so it is never truncated.
+    The object's bounding sphere lies at least one pixel inside the (size, size) image: never truncated.
     """
     shape = SHAPES[int(rng.integers(len(SHAPES)))]
     variant = int(rng.integers(NUM_VARIANTS))
@@ -95,7 +96,7 @@ def sample_scene(rng, size: int = 128):
     distance = round(float(rng.uniform(*DISTANCE_RANGE)), _DECIMALS)
     scale = float(rng.uniform(*SCALE_RANGE))
     radius = scale * FILL_FRACTION * size
-    center = tuple(rng.uniform(radius, size - 1 - radius, size=2).tolist())
+    center = tuple(rng.uniform(radius + 1.0, size - 2.0 - radius, size=2).tolist())
     return {
         "shape": shape,
         "variant": variant,
@@ -173,6 +174,8 @@ def build_dataset(
     """
     if images < 1:
         raise ValueError(f"images must be >= 1, got {images}")
+    if size < MIN_SIZE:
+        raise ValueError(f"size must be >= {MIN_SIZE} pixels, got {size}")
     if not 0.0 <= val_fraction <= 1.0:
         raise ValueError(f"val_fraction must be in [0, 1], got {val_fraction}")
     out_dir = os.path.abspath(os.fspath(out_dir))
