@@ -10,8 +10,9 @@ counter-clockwise (y up), flip y and add the principal point. Pixel coordinates 
 (OpenCV's convention), so the image centre is ((W − 1)/2, (H − 1)/2).
 
 Shapes are unions of convex parts (boxes, prisms, frusta). Within a part, back-face culling leaves faces that never
-overlap; parts are painted far to near using, for every pair, a separating plane found when the mesh is built (the
-part on the camera's side of the plane is in front). Shading is Lambertian with the light fixed in the camera frame
+overlap; parts are painted in a topological order of "may hide" constraints between parts whose screen boxes overlap,
+each read off a separating plane found when the mesh is built (the part on the camera's side of the plane may hide
+the other, never the reverse). Checked pixel by pixel against a ray caster in tests/test_synthetic.py. Shading is Lambertian with the light fixed in the camera frame
 before the in-plane rotation, so that it is unchanged by in-plane rotation and mirror-symmetric under a flip.
 """
 
@@ -161,10 +162,9 @@ def box(x0, x1, y0, y1, z0, z1, colour):
     return prism([(x0, y0), (x1, y0), (x1, y1), (x0, y1)], "z", z0, z1, colour)
 
 
-def regular_polygon(sides: int, radius: float, centre=(0.0, 0.0), flat_at_zero: bool = True):
-    """(sides, 2) regular polygon; with flat_at_zero an edge (not a vertex) faces the +first-coordinate direction."""
-    offset = math.pi / sides if flat_at_zero else 0.0
-    angles = offset + 2.0 * math.pi * np.arange(sides) / sides
+def regular_polygon(sides: int, radius: float, centre=(0.0, 0.0)):
+    """(sides, 2) regular polygon (circumradius `radius`) with an edge, not a vertex, facing the +first axis."""
+    angles = math.pi / sides + 2.0 * math.pi * np.arange(sides) / sides
     return np.stack([centre[0] + radius * np.cos(angles), centre[1] + radius * np.sin(angles)], axis=1)
 
 
@@ -313,7 +313,7 @@ def _edges(faces):
     return {tuple(sorted((f[j], f[(j + 1) % len(f)]))) for f in faces for j in range(len(f))}
 
 
-def _separator(part_p: Part, part_q: Part, tolerance: float):
+def _separator(part_p: Part, part_q: Part, tolerance: float, where: str):
     """Plane (n, c), ‖n‖ = 1, with part_p in n·x ≥ c and part_q in n·x ≤ c; raises if the parts interpenetrate."""
     vp, vq = part_p.vertices, part_q.vertices
     candidates = []
@@ -336,7 +336,7 @@ def _separator(part_p: Part, part_q: Part, tolerance: float):
                 return np.append(n, c)
             if np.all(vp @ n <= c + tolerance) and np.all(vq @ n >= c - tolerance):
                 return np.append(-n, -c)
-    raise ValueError("mesh parts interpenetrate: no separating plane between two convex parts")
+    raise ValueError(f"{where} interpenetrate: no separating plane between the two convex parts")
 
 
 def _variant_stretch(shape: str, variant: int):
@@ -380,7 +380,7 @@ def mesh(shape: str, variant: int = 0) -> Mesh:
     separators = np.zeros((count, count, 4))
     for p in range(count):
         for q in range(p + 1, count):
-            plane = _separator(parts[p], parts[q], tolerance=1e-7)
+            plane = _separator(parts[p], parts[q], tolerance=1e-7, where=f"shape {shape!r} parts {p} and {q}")
             separators[p, q], separators[q, p] = plane, -plane
     return Mesh(
         vertices=np.concatenate(vertices),
