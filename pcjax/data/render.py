@@ -12,8 +12,9 @@ counter-clockwise (y up), flip y and add the principal point. Pixel coordinates 
 Shapes are unions of convex parts (boxes, prisms, frusta). Within a part, back-face culling leaves faces that never
 overlap; parts are painted in a topological order of "may hide" constraints between parts whose screen boxes overlap,
 each read off a separating plane found when the mesh is built (the part on the camera's side of the plane may hide
-the other, never the reverse). Checked pixel by pixel against a ray caster in tests/test_synthetic.py. Shading is Lambertian with the light fixed in the camera frame
-before the in-plane rotation, so that it is unchanged by in-plane rotation and mirror-symmetric under a flip.
+the other, never the reverse). Checked pixel by pixel against a ray caster in tests/test_synthetic.py. Shading is
+Lambertian with the light fixed in the camera frame before the in-plane rotation, so that it is unchanged by in-plane
+rotation and mirror-symmetric under a flip.
 """
 
 import functools
