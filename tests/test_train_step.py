@@ -1,0 +1,416 @@
+"""The training step against a PyTorch version of the reference recipe, across devices, frozen and in bf16.
+
+The torch side here is written from the paper's recipe (reference train.py semantics), independently of the
+package: bins and angle loss in the reference's bin coordinates, PoseNCE with float64 rotations, torch Adam with
+weight_decay, batch norm in train mode for both encoder passes (the positives' pass updates the running
+statistics a second time).
+"""
+
+import functools
+import math
+
+import jax
+import numpy as np
+import optax
+import pytest
+import torch
+import torch.nn.functional as F
+from torch_models import random_head, random_resnet
+
+from pcjax import model
+from pcjax import train_step as ts
+
+ARCH, SIZE, B = "resnet18", 32, 4
+LR, LR_FEAT = 1e-3, 5e-4
+# Float32 tolerances. Loss and gradient norm: relative. Parameters after each of two Adam steps: 1e-6 absolute
+# (0.1 % of one update, lr = 1e-3) plus Adam's sensitivity to a gradient error of GRAD_EPS · rms (see
+# assert_params_close); the second update m̂/√v̂ mixes two gradients, so it checks their values, not only their
+# signs. Batch-norm running statistics: relative to each tensor's scale.
+LOSS_RTOL, GRAD_NORM_RTOL, PARAM_ATOL, STATE_RTOL, GRAD_EPS = 2e-5, 1e-4, 1e-6, 1e-4, 1e-4
+PRE_BN_BIASES = ("head.compress.0.bias", "head.compress.3.bias", "head.compress.6.bias")
+
+
+# ------------------------------------------------------------------------------------------ torch reference
+
+
+def torch_bin_coordinates(angles):
+    """(N, 3) dataset degrees -> bin coordinates a' = 360 - a mod 360, e' = e + 90, i' = i + 180 mod 360."""
+    a, e, i = angles[:, 0], angles[:, 1], angles[:, 2]
+    return torch.stack([torch.remainder(360.0 - a, 360.0), e + 90.0, torch.remainder(i + 180.0, 360.0)], 1)
+
+
+def torch_angle_loss(outputs, angles):
+    """Sum of the three bin cross-entropies + SmoothL1(5·offset in the true bin, 5·true offset) over N x 3."""
+    coords = torch_bin_coordinates(angles)
+    bins = torch.div(coords, 15.0, rounding_mode="floor").long()
+    target = torch.remainder(coords, 15.0) / 15.0
+    rows = torch.arange(angles.shape[0])
+    loss, predicted = 0.0, []
+    for column, name in enumerate(("azi", "ele", "inp")):
+        loss = loss + F.cross_entropy(outputs[f"cls_{name}"], bins[:, column])
+        predicted.append(outputs[f"reg_{name}"][rows, bins[:, column]])
+    return loss + F.smooth_l1_loss(5.0 * torch.stack(predicted, 1), 5.0 * target)
+
+
+def torch_rotations(angles):
+    """(N, 3) degrees -> (N, 3, 3) float64 R = Rz(i) Rx(e - 90°) Rz(-a)."""
+    a, e, i = torch.deg2rad(angles.double()).unbind(1)
+
+    def rz(t):
+        c, s, z, o = torch.cos(t), torch.sin(t), torch.zeros_like(t), torch.ones_like(t)
+        return torch.stack([c, -s, z, s, c, z, z, z, o], 1).reshape(-1, 3, 3)
+
+    def rx(t):
+        c, s, z, o = torch.cos(t), torch.sin(t), torch.zeros_like(t), torch.ones_like(t)
+        return torch.stack([o, z, z, z, c, -s, z, s, c], 1).reshape(-1, 3, 3)
+
+    return rz(i) @ rx(e - math.pi / 2) @ rz(-a)
+
+
+def torch_pose_nce(query, positive, angles, tau):
+    """Linear-weighted PoseNCE; distance = geodesic angle / π from float64 matrices via atan2 (0 on the diagonal)."""
+    q, p = F.normalize(query, dim=-1), F.normalize(positive, dim=-1)
+    r = torch_rotations(angles)
+    m = torch.einsum("iab,kac->ikbc", r, r)
+    skew = torch.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1)
+    trace = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
+    dist = (torch.atan2(skew.norm(dim=-1), trace - 1.0) / math.pi).float()
+    pos = torch.exp((q * p).sum(-1) / tau)
+    neg = (torch.exp(q @ q.T / tau) * dist).sum(-1)
+    return (-torch.log(pos / (pos + neg))).mean()
+
+
+def torch_acc30(outputs, angles):
+    """Fraction of predictions (argmax bin + offset) within 30° of the labels."""
+    coords = torch.stack(
+        [
+            (outputs[f"cls_{n}"].argmax(1) + outputs[f"reg_{n}"].gather(1, outputs[f"cls_{n}"].argmax(1, True))[:, 0])
+            * 15.0
+            for n in ("azi", "ele", "inp")
+        ],
+        1,
+    )
+    pred = torch.stack([360.0 - coords[:, 0], coords[:, 1] - 90.0, coords[:, 2] - 180.0], 1)
+    r = torch_rotations(pred).transpose(1, 2) @ torch_rotations(angles)
+    trace = r.diagonal(dim1=1, dim2=2).sum(-1)
+    err = torch.rad2deg(torch.arccos(((trace - 1) / 2).clamp(-1, 1)))
+    return (err <= 30.0).double().mean().item()
+
+
+def torch_step(encoder, head, optimizers, batch, *, kappa=1.0, tau=0.5, frozen=False):
+    """One reference step on NHWC numpy batch; returns (loss, acc30, total gradient norm)."""
+    nchw = lambda x: torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2)))
+    views, angles = batch["views"], torch.from_numpy(batch["angles"].reshape(-1, 3))
+    b = views.shape[1]
+    encoder.train(not frozen)
+    head.train()
+    feats = encoder.features(nchw(views.reshape(-1, *views.shape[2:])))
+    outputs = head(feats)
+    loss = torch_angle_loss(outputs, angles)
+    if kappa:
+        feats_pos = encoder.features(nchw(batch["positive"]))
+        loss = loss + kappa * torch_pose_nce(feats[:b], feats_pos, angles[:b], tau)
+    for opt in optimizers:
+        opt.zero_grad()
+    loss.backward()
+    grads = [p.grad for m in (encoder, head) for p in m.parameters() if p.grad is not None]
+    grad_norm = torch.sqrt(sum((g.double() ** 2).sum() for g in grads)).item()
+    for opt in optimizers:
+        opt.step()
+    return loss.item(), torch_acc30(outputs, angles), grad_norm
+
+
+def torch_to_tree(module):
+    """torch module -> (params, state) nested dicts in JAX layout (HWIO kernels, (in, out) linear weights)."""
+    flat_params, flat_state = {}, {}
+    for key, tensor in module.state_dict().items():
+        if key.startswith("fc."):
+            continue
+        value = tensor.detach().numpy().copy()
+        value = value.transpose(2, 3, 1, 0) if value.ndim == 4 else value.T if value.ndim == 2 else value
+        if key.endswith(("running_mean", "running_var", "num_batches_tracked")):
+            flat_state[key] = value.astype(np.int32) if key.endswith("num_batches_tracked") else value
+        else:
+            flat_params[key] = value
+    return model.unflatten(flat_params), model.unflatten(flat_state)
+
+
+def torch_trees(encoder, head):
+    """(params, state) of the torch encoder + head in the JAX model's layout."""
+    (enc_p, enc_s), (head_p, head_s) = torch_to_tree(encoder), torch_to_tree(head)
+    return {"encoder": enc_p, "head": head_p}, {"encoder": enc_s, "head": head_s}
+
+
+def torch_gradient_scales(encoder, head, params_before):
+    """Per component of the last torch backward: (|g + wd·p|, rms of g's nonzero entries in its tensor, g == 0)."""
+    before = model.flatten(params_before)
+    flat = {}
+    for name, module in (("encoder", encoder), ("head", head)):
+        for key, p in module.named_parameters():
+            if key.startswith("fc."):
+                continue
+            g = np.zeros(p.shape, np.float32) if p.grad is None else p.grad.numpy().copy()
+            g = g.transpose(2, 3, 1, 0) if g.ndim == 4 else g.T if g.ndim == 2 else g
+            rms = np.sqrt(np.mean(np.square(g[g != 0], dtype=np.float64))) if g.any() else 0.0
+            flat[f"{name}.{key}"] = (np.abs(g + 5e-4 * before[f"{name}.{key}"]), np.full(g.shape, rms), g == 0)
+    return {k: v for k, v in flat.items()}
+
+
+def merge_scales(old, new):
+    """Scales over several steps: largest |g_total| and rms, zero only if zero at every step."""
+    if old is None:
+        return new
+    return {k: (np.maximum(old[k][0], v[0]), np.maximum(old[k][1], v[1]), old[k][2] & v[2]) for k, v in new.items()}
+
+
+def torch_models(seed=0):
+    encoder = random_resnet(ARCH, seed=seed)
+    head = random_head(encoder.feature_dim, seed=seed + 1)
+    return (encoder, head, *torch_trees(encoder, head))
+
+
+def torch_optimizers(encoder, head, *, frozen=False):
+    opts = [torch.optim.Adam(head.parameters(), lr=LR, betas=(0.9, 0.999), eps=1e-8, weight_decay=5e-4)]
+    if frozen:
+        for p in encoder.parameters():
+            p.requires_grad_(False)
+    else:
+        opts.append(torch.optim.Adam(encoder.parameters(), lr=LR_FEAT, betas=(0.9, 0.999), eps=1e-8, weight_decay=5e-4))
+    return opts
+
+
+# -------------------------------------------------------------------------------------------------- helpers
+
+
+def random_batch(rng, b=B, size=SIZE, views=3):
+    low, high = np.array([0.0, -85.0, -175.0]), np.array([360.0, 85.0, 175.0])
+    return {
+        "views": rng.normal(size=(views, b, size, size, 3)).astype(np.float32),
+        "angles": rng.uniform(low, high, size=(views, b, 3)).astype(np.float32),
+        "positive": rng.normal(size=(b, size, size, 3)).astype(np.float32),
+    }
+
+
+@functools.cache
+def jitted_step(lr_feat=LR_FEAT, precision="f32"):
+    optimizer = ts.make_optimizer(lr=LR, lr_feat=lr_feat, decay_step=100)
+    config = ts.StepConfig(freeze_encoder=lr_feat == 0, precision=precision)
+    step = jax.jit(lambda p, s, o, b: ts.train_step(p, s, o, b, optimizer=optimizer, config=config))
+    return optimizer, step
+
+
+def assert_trees_close(got, want, *, atol=0.0, rtol_scale=0.0, what=""):
+    flat_got, flat_want = model.flatten(got), model.flatten(want)
+    assert flat_got.keys() == flat_want.keys()
+    for key in flat_want:
+        g, w = np.asarray(flat_got[key], np.float64), np.asarray(flat_want[key], np.float64)
+        assert g.shape == w.shape, key
+        bound = atol + rtol_scale * max(np.max(np.abs(w)), 1e-12)
+        err = np.max(np.abs(g - w))
+        assert err <= bound, f"{what}{key}: max difference {err:.3g} > {bound:.3g}"
+
+
+def assert_params_close(got, want, scales, lrs):
+    """Parameters within PARAM_ATOL plus Adam's float32 sensitivity, which is large only for rare components.
+
+    Adam's update lr · m̂ / (√v̂ + eps) is scale-free in the gradient g: an error δg moves it by about
+    lr · δg / |g|. With backward passes that agree to GRAD_EPS · rms(g) per tensor (float32, different kernels),
+    a component may differ by PARAM_ATOL + lr · GRAD_EPS · rms / |g|; that bound is loose (> lr / 10) only for
+    components whose gradient is within 1e-3·rms of 0, which must stay rare (< 1 %). Components with g exactly 0
+    (e.g. off-centre taps of 3x3 kernels on 1x1 maps) get the deterministic weight-decay update: PARAM_ATOL.
+    The head's Linear biases feeding batch norm have no true gradient (batch norm in train mode cancels them),
+    only rounding noise next to the weight-decay term, so Adam moves them by noise-driven amounts: they are only
+    held to one step's worth of movement (2·lr); the loss, which they cannot change, is compared instead.
+    """
+    flat_got, flat_want = model.flatten(got), model.flatten(want)
+    assert flat_got.keys() == flat_want.keys() == scales.keys()
+    loose = total = 0
+    for key, w in flat_want.items():
+        g_total, rms, zero = scales[key]
+        lr = lrs[key.split(".")[0]]
+        bound = PARAM_ATOL + np.where(zero, 0.0, lr * GRAD_EPS * rms / np.maximum(g_total, 1e-30))
+        if key in PRE_BN_BIASES:  # gradient 0 analytically (batch norm removes the mean): only rounding noise
+            bound = np.maximum(bound, 2 * lr)
+        err = np.abs(np.asarray(flat_got[key], np.float64) - w)
+        worst = np.argmax(err - bound)
+        assert err.flat[worst] <= bound.flat[worst], (
+            f"params.{key}: difference {err.flat[worst]:.3g} > {bound.flat[worst]:.3g}"
+        )
+        loose, total = loose + np.sum(bound > max(0.1 * lr, PARAM_ATOL)), total + w.size
+    assert loose < 1e-2 * total, f"{loose} of {total} components have a loose bound"
+
+
+# ---------------------------------------------------------------------------------------------------- tests
+
+
+def test_schedule_follows_reference_epoch_rule():
+    # reference: at the start of 0-based epoch e, if (e + 1) % lr_step == 0 set lr = base / 10 (and it stays)
+    lr_step, epochs, per_epoch = 12, 15, 7
+    low, want = False, []
+    for epoch in range(epochs):
+        low = low or (epoch + 1) % lr_step == 0
+        want += [0.1 if low else 1.0] * per_epoch
+    schedule = ts.step_lr(1.0, ts.decay_step_of(lr_step, per_epoch))
+    got = [float(schedule(count)) for count in range(epochs * per_epoch)]
+    np.testing.assert_allclose(got, want, rtol=1e-7)
+
+
+@pytest.mark.parametrize("lr_feat", [2e-3, 0.0])
+def test_optimizer_matches_torch_adam_with_l2_and_step_decay(lr_feat):
+    rng = np.random.default_rng(1)
+    shapes = {"encoder": {"conv": (3, 3, 2, 4), "bn": (4,)}, "head": {"fc": (4, 5), "b": (5,)}}
+    params = jax.tree.map(
+        lambda s: rng.normal(size=s).astype(np.float32), shapes, is_leaf=lambda x: isinstance(x, tuple)
+    )
+    torch_params = {k: {n: torch.tensor(v, requires_grad=True) for n, v in sub.items()} for k, sub in params.items()}
+    lr, decay_step, steps = 1e-2, 3, 6
+    groups = [("head", lr)] + ([("encoder", lr_feat)] if lr_feat else [])
+    torch_opts = [torch.optim.Adam(torch_params[g].values(), lr=r, weight_decay=5e-4) for g, r in groups]
+    optimizer = ts.make_optimizer(lr=lr, lr_feat=lr_feat, decay_step=decay_step)
+    opt_state = optimizer.init(params)
+    for step in range(steps):
+        grads = jax.tree.map(lambda p: rng.normal(size=p.shape).astype(np.float32), params)
+        if step == decay_step:  # the reference's adjust_learning_rate
+            for opt, (_, r) in zip(torch_opts, groups, strict=True):
+                for group in opt.param_groups:
+                    group["lr"] = r * 0.1
+        for opt, (g, _) in zip(torch_opts, groups, strict=True):
+            for name, tensor in torch_params[g].items():
+                tensor.grad = torch.from_numpy(grads[g][name])
+            opt.step()
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        params = jax.tree.map(lambda p, u: np.asarray(p + u), params, updates)
+    want = {k: {n: t.detach().numpy() for n, t in sub.items()} for k, sub in torch_params.items()}
+    assert_trees_close(params, want, atol=1e-6)
+    if not lr_feat:
+        assert all(
+            np.array_equal(params["encoder"][n], torch_params["encoder"][n].detach().numpy()) for n in shapes["encoder"]
+        )
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("frozen", [False, True])
+def test_two_steps_match_torch_recipe(frozen):
+    rng = np.random.default_rng(2)
+    encoder, head, params, state = torch_models(seed=3)
+    optimizers = torch_optimizers(encoder, head, frozen=frozen)
+    optimizer, step = jitted_step(lr_feat=0.0 if frozen else LR_FEAT)
+    opt_state = optimizer.init(params)
+    start_encoder = jax.tree.map(np.array, (params["encoder"], state["encoder"]))
+    scales = None
+    for _ in range(2):
+        batch = random_batch(rng)
+        before = jax.tree.map(np.array, params)
+        want_loss, want_acc, want_grad_norm = torch_step(encoder, head, optimizers, batch, frozen=frozen)
+        params, state, opt_state, metrics = step(params, state, opt_state, batch)
+        np.testing.assert_allclose(float(metrics["loss"]), want_loss, rtol=LOSS_RTOL)
+        np.testing.assert_allclose(float(metrics["grad_norm"]), want_grad_norm, rtol=GRAD_NORM_RTOL)
+        assert float(metrics["acc30"]) == pytest.approx(want_acc, abs=1e-6)
+        assert float(metrics["finite"]) == 1.0
+
+        scales = merge_scales(scales, torch_gradient_scales(encoder, head, before))
+        want_params, want_state = torch_trees(encoder, head)
+        assert_params_close(params, want_params, scales, {"encoder": 0.0 if frozen else LR_FEAT, "head": LR})
+        assert_trees_close(state, want_state, rtol_scale=STATE_RTOL, what="state.")
+        # continue both from torch's parameters, so that the few noise-level components cannot compound
+        params = jax.tree.map(jax.numpy.asarray, want_params)
+    if frozen:  # no update, no weight decay, eval-mode batch norm: bit-identical encoder
+        for got, start in zip(
+            jax.tree.leaves((params["encoder"], state["encoder"])), jax.tree.leaves(start_encoder), strict=True
+        ):
+            np.testing.assert_array_equal(np.asarray(got), start)
+
+
+def _reversed_batch(batch):
+    return {k: v[::-1] if k == "positive" else v[:, ::-1] for k, v in batch.items()}
+
+
+@pytest.mark.slow
+def test_two_devices_take_the_one_device_step():
+    """pmap over 2 devices (global batch norm, gathered PoseNCE keys, pmean'd gradients) = 1 device, whole batch.
+
+    Plain SGD with lr 1 makes the parameter change equal to the gradient, so parameters compare gradients (Adam
+    would hide them behind its sign-like first update). Tolerance per tensor: 1e-5 of its largest gradient
+    component, or 4x the float32 noise floor measured by the same one-device step on the batch in reverse order
+    (a pure reordering of the sums: 2-5e-5 here for some tensors, BN in train mode on 16 samples cancels a lot).
+    The head's Linear biases feeding batch norm have an analytic gradient of 0 (pure rounding noise) and are
+    left out. Metrics and BN statistics: 1e-5.
+    """
+    assert jax.local_device_count() >= 2, "conftest should give two CPU devices"
+    rng = np.random.default_rng(4)
+    _, _, params, state = torch_models(seed=5)
+    optimizer, config = optax.sgd(1.0), ts.StepConfig()
+    opt_state = optimizer.init(params)
+    batch = random_batch(rng)
+    one = jax.jit(lambda p, s, o, b: ts.train_step(p, s, o, b, optimizer=optimizer, config=config))
+    want_params, want_state, _, want_metrics = jax.tree.map(np.asarray, one(params, state, opt_state, batch))
+    reordered_params = jax.tree.map(np.asarray, one(params, state, opt_state, _reversed_batch(batch))[0])
+
+    loader_like = {name: batch["views"][k] for k, name in enumerate(("original", "flipped", "rotated"))}
+    loader_like.update(
+        {f"angles_{name}": batch["angles"][k] for k, name in enumerate(("original", "flipped", "rotated"))}
+    )
+    loader_like["positive"] = batch["positive"]
+    devices = jax.local_devices()[:2]
+    two = ts.pmap_train_step(optimizer, config)
+    got = two(*ts.replicate((params, state, opt_state), devices), ts.device_batch(loader_like, 2))
+    got_params, got_state, _, got_metrics = ts.unreplicate(got)
+    for name in ("loss", "loss_angle", "loss_nce", "acc30", "grad_norm"):
+        np.testing.assert_allclose(got_metrics[name], want_metrics[name], rtol=1e-5, err_msg=name)
+    start = model.flatten(jax.tree.map(np.asarray, params))
+    got_flat, want_flat, noise_flat = (model.flatten(t) for t in (got_params, want_params, reordered_params))
+    for key in start:
+        if key in PRE_BN_BIASES:
+            continue
+        want_grad = start[key] - want_flat[key]
+        noise = np.max(np.abs(start[key] - noise_flat[key] - want_grad))
+        err = np.max(np.abs(start[key] - got_flat[key] - want_grad))
+        bound = max(1e-5 * np.max(np.abs(want_grad)), 4 * noise)
+        assert err <= bound, f"gradient of {key}: 2 devices differ by {err:.3g} > {bound:.3g} (noise {noise:.3g})"
+    assert_trees_close(got_state, want_state, rtol_scale=1e-5, what="state.")
+
+
+@pytest.mark.slow
+def test_bf16_step_keeps_float32_params_and_close_loss():
+    rng = np.random.default_rng(6)
+    _, _, params, state = torch_models(seed=7)
+    batch = random_batch(rng)
+    optimizer, step32 = jitted_step()
+    _, step16 = jitted_step(precision="bf16")
+    opt_state = optimizer.init(params)
+    want = step32(params, state, opt_state, batch)
+    got = step16(params, state, opt_state, batch)
+    # bf16 keeps 8 bits of mantissa: losses agree to about 1 %
+    np.testing.assert_allclose(float(got[3]["loss"]), float(want[3]["loss"]), rtol=2e-2)
+    for tree in got[:3]:
+        for leaf in jax.tree.leaves(tree):
+            assert leaf.dtype in (np.float32, np.int32), leaf.dtype
+    moved = [
+        np.max(np.abs(np.asarray(a) - np.asarray(b)))
+        for a, b in zip(jax.tree.leaves(got[0]), jax.tree.leaves(params), strict=True)
+    ]
+    assert min(moved) > 0.0  # every tensor received an update
+
+
+def test_device_batch_splits_each_view_per_device():
+    rng = np.random.default_rng(8)
+    names = ("original", "flipped", "rotated", "positive")
+    batch = {n: rng.normal(size=(6, 4, 4, 3)).astype(np.float32) for n in names}
+    batch.update({f"angles_{n}": rng.normal(size=(6, 3)).astype(np.float32) for n in names[:3]})
+    out = ts.device_batch(batch, 2, flip=False)
+    assert out["views"].shape == (2, 2, 3, 4, 4, 3)
+    np.testing.assert_array_equal(out["views"][1, 0], batch["original"][3:])
+    np.testing.assert_array_equal(out["views"][1, 1], batch["rotated"][3:])
+    np.testing.assert_array_equal(out["angles"][0, 1], batch["angles_rotated"][:3])
+    np.testing.assert_array_equal(out["positive"][1], batch["positive"][3:])
+    with pytest.raises(ValueError, match="does not split evenly"):
+        ts.device_batch(batch, 4)
+
+
+def test_replicate_roundtrip():
+    tree = {"a": np.arange(6.0, dtype=np.float32).reshape(2, 3), "b": {"c": np.int32(7)}}
+    replicated = ts.replicate(tree)
+    assert replicated["a"].shape == (jax.local_device_count(), 2, 3)
+    back = ts.unreplicate(replicated)
+    np.testing.assert_array_equal(back["a"], tree["a"])
+    assert back["b"]["c"] == 7
