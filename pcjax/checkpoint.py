@@ -1,0 +1,167 @@
+"""Training checkpoints: params, state and optimiser state as safetensors, plus a JSON of where the run stands.
+
+Layout under a run folder:  OUT/checkpoints/step-000001234/{arrays.safetensors, meta.json}
+- arrays.safetensors: flat keys `params.<dotted>`, `state.<dotted>` (as pcjax.model.save) and `opt.<path>` for
+  the leaves of the optax state, flattened in tree order with their key paths.
+- meta.json: {"step", "epoch", "step_in_epoch", "rng", "config", ...} (whatever the caller passes).
+A checkpoint is written into a hidden temporary folder beside its final name and renamed into place, so a
+reader (or a run killed mid-write) never sees half of one. Only the newest `keep` checkpoints are kept.
+"""
+
+import json
+import os
+import re
+import shutil
+import tempfile
+
+import jax
+import numpy as np
+
+from pcjax.model import flatten, unflatten
+
+ARRAYS = "arrays.safetensors"
+META = "meta.json"
+_NAME = re.compile(r"^step-(\d{9})$")
+
+
+def checkpoint_dir(out_dir) -> str:
+    return os.path.join(str(out_dir), "checkpoints")
+
+
+def _opt_key(path) -> str:
+    return "opt" + jax.tree_util.keystr(path)
+
+
+def flatten_opt_state(opt_state) -> dict:
+    """optax state -> {"opt<key path>": numpy array}, one entry per leaf."""
+    leaves = jax.tree_util.tree_flatten_with_path(opt_state)[0]
+    return {_opt_key(path): np.asarray(leaf) for path, leaf in leaves}
+
+
+def unflatten_opt_state(flat: dict, template, source: str = "checkpoint"):
+    """Rebuild an optax state shaped like `template` (e.g. optimizer.init(params)) from flatten_opt_state output."""
+    paths_leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
+    leaves = []
+    for path, ref in paths_leaves:
+        key = _opt_key(path)
+        if key not in flat:
+            raise ValueError(
+                f"{source}: optimiser state entry {key!r} missing (was the optimiser configured differently?)"
+            )
+        value = flat[key]
+        if value.shape != np.shape(ref) or value.dtype != np.asarray(ref).dtype:
+            raise ValueError(
+                f"{source}: optimiser state entry {key!r} is {value.dtype}{list(value.shape)}, "
+                f"expected {np.asarray(ref).dtype}{list(np.shape(ref))}"
+            )
+        leaves.append(value)
+    extra = sorted(set(k for k in flat if k.startswith("opt")) - {_opt_key(p) for p, _ in paths_leaves})
+    if extra:
+        raise ValueError(f"{source}: unexpected optimiser state entries {extra[:5]}")
+    return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+def _fsync_write(path, data: bytes) -> None:
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def save(out_dir, *, params, state, opt_state, meta: dict, keep: int = 2) -> str:
+    """Write a checkpoint for meta["step"] atomically; prune to the newest `keep`. Returns its folder.
+
+    params/state/opt_state: host (or single-device) trees. meta must be JSON-serialisable and hold "step".
+    """
+    from safetensors.numpy import save as save_tensors
+
+    step = int(meta["step"])
+    root = checkpoint_dir(out_dir)
+    os.makedirs(root, exist_ok=True)
+    final = os.path.join(root, f"step-{step:09d}")
+    tensors = {k: np.asarray(v) for k, v in flatten({"params": params, "state": state}).items()}
+    tensors.update(flatten_opt_state(opt_state))
+    tmp = tempfile.mkdtemp(dir=root, prefix=f".tmp-step-{step:09d}-")
+    try:
+        _fsync_write(os.path.join(tmp, ARRAYS), save_tensors(tensors, metadata={"format": "pcjax-train-checkpoint-v1"}))
+        _fsync_write(os.path.join(tmp, META), json.dumps(meta, indent=1, sort_keys=True).encode())
+        if os.path.exists(final):
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    for old in list_checkpoints(out_dir)[:-keep]:
+        shutil.rmtree(old, ignore_errors=True)
+    for name in os.listdir(root):
+        if name.startswith(".tmp-step-") and not name.startswith(os.path.basename(tmp)):
+            shutil.rmtree(os.path.join(root, name), ignore_errors=True)
+    return final
+
+
+def list_checkpoints(out_dir) -> list:
+    """Complete checkpoint folders under out_dir, oldest first."""
+    root = checkpoint_dir(out_dir)
+    if not os.path.isdir(root):
+        return []
+    names = sorted(n for n in os.listdir(root) if _NAME.match(n) and os.path.isfile(os.path.join(root, n, META)))
+    return [os.path.join(root, n) for n in names]
+
+
+def latest(out_dir) -> str | None:
+    """The newest complete checkpoint folder under out_dir, or None."""
+    found = list_checkpoints(out_dir)
+    return found[-1] if found else None
+
+
+def read_meta(path) -> dict:
+    """meta.json of a checkpoint folder."""
+    file = os.path.join(str(path), META)
+    try:
+        with open(file) as f:
+            return json.load(f)
+    except (OSError, json.JSONDecodeError) as err:
+        raise ValueError(f"{file}: unreadable checkpoint metadata ({err})") from err
+
+
+def _match_template(flat: dict, template, prefix: str, source: str):
+    """Rebuild `template`'s tree (keys, shapes, dtypes) from flat `prefix.<dotted>` entries; clear errors."""
+    want = {f"{prefix}.{k}": v for k, v in flatten(template).items()}
+    have = {k for k in flat if k == prefix or k.startswith(prefix + ".")}
+    missing, extra = sorted(set(want) - have), sorted(have - set(want))
+    if missing or extra:
+        raise ValueError(f"{source}: entries do not match the model: missing {missing[:5]}, unexpected {extra[:5]}")
+    for key, ref in want.items():
+        if flat[key].shape != np.shape(ref) or flat[key].dtype != np.asarray(ref).dtype:
+            raise ValueError(
+                f"{source}: {key} is {flat[key].dtype}{list(flat[key].shape)}, "
+                f"expected {np.asarray(ref).dtype}{list(np.shape(ref))}"
+            )
+    dotted = lambda path: ".".join([prefix, *(str(k.key) for k in path)])
+    return jax.tree_util.tree_map_with_path(lambda path, _: flat[dotted(path)], template)
+
+
+def load(path, opt_state_template=None, like=None):
+    """Read a checkpoint folder. Returns (params, state, opt_state or None, meta), arrays as numpy.
+
+    opt_state_template: a tree shaped like the optimiser state (optimizer.init(params)); without it the
+    optimiser state is not rebuilt (e.g. for evaluation). like: optional (params, state) of the model being
+    resumed; the checkpoint must match it key by key, shape by shape (empty subtrees are kept).
+    """
+    from safetensors.numpy import load_file
+
+    file = os.path.join(str(path), ARRAYS)
+    try:
+        flat = load_file(file)
+    except Exception as err:  # safetensors raises several types for bad files
+        raise ValueError(f"{file}: not a readable checkpoint ({err})") from err
+    if like is not None:
+        params = _match_template(flat, like[0], "params", file)
+        state = _match_template(flat, like[1], "state", file)
+    else:
+        tree = unflatten({k: v for k, v in flat.items() if not k.startswith("opt")})
+        if "params" not in tree:
+            raise ValueError(f"{file}: no 'params.*' entries")
+        params, state = tree["params"], tree.get("state", {})
+    opt_state = None if opt_state_template is None else unflatten_opt_state(flat, opt_state_template, file)
+    return params, state, opt_state, read_meta(path)
