@@ -11,6 +11,7 @@ Batches handed to the step (per device): "views" (V, b, S, S, 3) float32, "angle
 convention), "positive" (b, S, S, 3). `device_batch` builds them from a loader batch, already split per device.
 """
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -40,9 +41,35 @@ class StepConfig(NamedTuple):
 # ----------------------------------------------------------------------------------------------- optimiser
 
 
-def step_lr(base_lr: float, decay_step: int):
-    """Schedule: base_lr for updates 0 .. decay_step-1, base_lr / 10 from update `decay_step` on."""
+def step_lr(base_lr, decay_step):
+    """Schedule: base_lr for updates 0 .. decay_step-1, base_lr / 10 from update `decay_step` on (jnp or floats)."""
     return lambda count: jnp.where(count >= decay_step, base_lr * 0.1, base_lr)
+
+
+class StepLRState(NamedTuple):
+    """Update count and the schedule's values, kept in the optimiser state (not compiled into the step)."""
+
+    count: jnp.ndarray  # int32 (), updates done
+    base_lr: jnp.ndarray  # float32 ()
+    decay_step: jnp.ndarray  # int32 (), first update at base_lr / 10
+
+
+def scale_by_step_lr(base_lr: float, decay_step: int) -> optax.GradientTransformation:
+    """Multiply updates by -step_lr(base_lr, decay_step)(count). The rate and the decay step live in the state,
+    so runs that differ only in them share one compiled step."""
+
+    def init(params):
+        del params
+        return StepLRState(
+            jnp.zeros((), jnp.int32), jnp.asarray(base_lr, jnp.float32), jnp.asarray(decay_step, jnp.int32)
+        )
+
+    def update(updates, state, params=None):
+        del params
+        lr = step_lr(state.base_lr, state.decay_step)(state.count)
+        return jax.tree.map(lambda u: -lr * u, updates), state._replace(count=optax.safe_increment(state.count))
+
+    return optax.GradientTransformation(init, update)
 
 
 def adam_l2(base_lr: float, decay_step: int, *, weight_decay=5e-4, b1=0.9, b2=0.999, eps=1e-8):
@@ -54,14 +81,15 @@ def adam_l2(base_lr: float, decay_step: int, *, weight_decay=5e-4, b1=0.9, b2=0.
     return optax.chain(
         optax.add_decayed_weights(weight_decay),
         optax.scale_by_adam(b1=b1, b2=b2, eps=eps),
-        optax.scale_by_learning_rate(step_lr(base_lr, decay_step)),
+        scale_by_step_lr(base_lr, decay_step),
     )
 
 
 def make_optimizer(*, lr: float, lr_feat: float, decay_step: int, weight_decay: float = 5e-4):
     """Separate Adam-L2 for params["head"] (lr) and params["encoder"] (lr_feat; 0 freezes it: no update, no decay).
 
-    decay_step: the update index from which both learning rates are divided by 10.
+    decay_step: the update index from which both learning rates are divided by 10. The rates and decay_step are
+    state (optimizer.init puts them there); only "frozen or not" and weight_decay shape the update function.
     """
     encoder = optax.set_to_zero() if lr_feat == 0 else adam_l2(lr_feat, decay_step, weight_decay=weight_decay)
     transforms = {"encoder": encoder, "head": adam_l2(lr, decay_step, weight_decay=weight_decay)}
@@ -185,6 +213,20 @@ def pmap_train_step(optimizer, config: StepConfig):
         return train_step(params, state, opt_state, batch, optimizer=optimizer, config=config, axis_name=AXIS)
 
     return jax.pmap(step, axis_name=AXIS, donate_argnums=(0, 1, 2))
+
+
+def recipe_step(*, lr: float, lr_feat: float, decay_step: int, config: StepConfig, weight_decay: float = 5e-4):
+    """(optimizer, pmapped step) of the reference recipe. The compiled step is shared by every call with the same
+    config, weight_decay and frozen-or-not: rates and decay step reach it through the optimiser state."""
+    optimizer = make_optimizer(lr=lr, lr_feat=lr_feat, decay_step=decay_step, weight_decay=weight_decay)
+    return optimizer, _shared_pmap_step(lr_feat == 0, weight_decay, config)
+
+
+@functools.cache
+def _shared_pmap_step(frozen: bool, weight_decay: float, config: StepConfig):
+    # the update function ignores the values given here: they are read from the optimiser state
+    optimizer = make_optimizer(lr=1.0, lr_feat=0.0 if frozen else 1.0, decay_step=0, weight_decay=weight_decay)
+    return pmap_train_step(optimizer, config)
 
 
 # ------------------------------------------------------------------------------------------- device plumbing

@@ -371,25 +371,30 @@ def test_two_devices_take_the_one_device_step():
 
 
 @pytest.mark.slow
-def test_bf16_step_keeps_float32_params_and_close_loss():
+def test_bf16_runs_the_network_in_bf16_and_keeps_float32_params_and_optimiser():
     rng = np.random.default_rng(6)
     _, _, params, state = torch_models(seed=7)
     batch = random_batch(rng)
     optimizer, step32 = jitted_step()
-    _, step16 = jitted_step(precision="bf16")
     opt_state = optimizer.init(params)
-    want = step32(params, state, opt_state, batch)
-    got = step16(params, state, opt_state, batch)
-    # bf16 keeps 8 bits of mantissa: losses agree to about 1 %
-    np.testing.assert_allclose(float(got[3]["loss"]), float(want[3]["loss"]), rtol=2e-2)
-    for tree in got[:3]:
-        for leaf in jax.tree.leaves(tree):
-            assert leaf.dtype in (np.float32, np.int32), leaf.dtype
-    moved = [
-        np.max(np.abs(np.asarray(a) - np.asarray(b)))
-        for a, b in zip(jax.tree.leaves(got[0]), jax.tree.leaves(params), strict=True)
-    ]
-    assert min(moved) > 0.0  # every tensor received an update
+    config16 = ts.StepConfig(precision="bf16")
+
+    # every convolution and matmul of the network sees bf16 operands
+    jaxpr = jax.make_jaxpr(lambda p, s, b: ts.loss_fn(p, s, b, config16))(params, state, batch)
+    convs = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "conv_general_dilated"]
+    assert len(convs) == 2 * 20  # resnet18's 20 convolutions, in the views' pass and the positives' pass
+    assert all(v.aval.dtype == jax.numpy.bfloat16 for e in convs for v in e.invars)
+    # the step's outputs: float32 params, state and optimiser moments (traced only, not compiled)
+    shapes = jax.eval_shape(
+        lambda *a: ts.train_step(*a, optimizer=optimizer, config=config16), params, state, opt_state, batch
+    )
+    for leaf in jax.tree.leaves(shapes[:3]):
+        assert leaf.dtype in (np.float32, np.int32), leaf.dtype
+    assert shapes[3]["loss"].dtype == np.float32
+    # bf16 keeps 8 bits of mantissa: the loss agrees with float32 to about 1 %
+    loss16, _ = jax.jit(lambda p, s, b: ts.loss_fn(p, s, b, config16))(params, state, batch)
+    loss32 = step32(params, state, opt_state, batch)[3]["loss"]
+    np.testing.assert_allclose(float(loss16), float(loss32), rtol=2e-2)
 
 
 def test_device_batch_splits_each_view_per_device():

@@ -1,0 +1,184 @@
+"""train.py end to end on a tiny synthetic set: kill -9 and --resume, NaN stop, the demo path, evaluate.py.
+
+Runs use ResNet-18 at 32 px, batch 4 (2 per simulated device), as subprocesses sharing a persistent compilation
+cache: they all run the same step program, compiled once.
+"""
+
+import json
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from cli_runs import REPO, launch, records, subprocess_env
+
+sys.path.insert(0, str(REPO))
+
+import evaluate  # noqa: E402
+import train  # noqa: E402
+from pcjax import checkpoint, model  # noqa: E402
+from pcjax.data import synthetic  # noqa: E402
+
+TOTAL_STEPS = 9
+# The demo's settings (synthetic set, ResNet-18, 32 px, lr 1e-3) shrunk to batch 4 and 9 steps over 2 epochs of
+# about 6 steps, lr / 10 from epoch 2: the run crosses an epoch boundary (validation, checkpoint) and the decay.
+TINY = ["--demo", "--bs", "4", "--epochs", "2", "--lr-step", "2", "--steps", str(TOTAL_STEPS)]
+TINY += ["--save-every", "3", "--workers", "1"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synthetic") / "set"
+    synthetic.build_dataset(root, images=40, seed=1, size=48)
+    return str(root)
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    return subprocess_env(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def reference_run(dataset, env, tmp_path_factory):
+    """The uninterrupted tiny demo run (subprocess): its folder and its console output."""
+    out = tmp_path_factory.mktemp("reference") / "run"
+    log = out.parent / "console.log"
+    process = launch(["--data-root", dataset, *TINY, "--out", str(out)], env, log)
+    assert process.wait(timeout=600) == 0, log.read_text()
+    return out, log.read_text()
+
+
+def step_records(out):
+    return records(out, "step")
+
+
+def kill_after_step(process, out, step, timeout_s=600):
+    """Poll `out`/metrics.jsonl until `step` is recorded, then SIGKILL the process (a run dying mid-epoch)."""
+    deadline = time.monotonic() + timeout_s
+    while process.poll() is None and time.monotonic() < deadline:
+        if any(r["step"] >= step for r in step_records(out)):
+            os.kill(process.pid, signal.SIGKILL)
+            break
+        time.sleep(0.02)
+    return process.wait(timeout=60)
+
+
+def load_latest(out):
+    path = checkpoint.latest(out)
+    assert path is not None, f"no checkpoint under {out}"
+    return checkpoint.load(path)
+
+
+@pytest.mark.slow
+def test_killed_run_resumes_to_the_same_parameters(dataset, env, reference_run, tmp_path):
+    reference_out, _ = reference_run
+    per_epoch = checkpoint.read_meta(checkpoint.latest(reference_out))["steps_per_epoch"]
+    assert 4 < per_epoch < TOTAL_STEPS
+    args = ["--data-root", dataset, *TINY, "--no-eval", "--out", str(tmp_path / "run")]
+    victim = launch(args, env, tmp_path / "killed.log")
+    assert kill_after_step(victim, tmp_path / "run", 4) == -signal.SIGKILL, (tmp_path / "killed.log").read_text()
+    last = max(r["step"] for r in step_records(tmp_path / "run"))
+    assert 4 <= last < per_epoch, f"killed after step {last}: not mid-epoch"
+    assert checkpoint.read_meta(checkpoint.latest(tmp_path / "run"))["step"] == 3
+
+    resumed = launch([*args, "--resume"], env, tmp_path / "resumed.log")
+    assert resumed.wait(timeout=600) == 0, (tmp_path / "resumed.log").read_text()
+    assert "resumed" in (tmp_path / "resumed.log").read_text()
+
+    want_meta, got_meta = (checkpoint.read_meta(checkpoint.latest(o)) for o in (reference_out, tmp_path / "run"))
+    assert got_meta["step"] == want_meta["step"] == TOTAL_STEPS
+    assert (got_meta["epoch"], got_meta["step_in_epoch"]) == (1, TOTAL_STEPS - per_epoch)
+    from safetensors.numpy import load_file
+
+    want = load_file(os.path.join(checkpoint.latest(reference_out), checkpoint.ARRAYS))
+    got = load_file(os.path.join(checkpoint.latest(tmp_path / "run"), checkpoint.ARRAYS))
+    assert got.keys() == want.keys() and any(k.startswith("opt") for k in want)
+    for key in want:  # params, batch-norm state and Adam moments: bit for bit
+        np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+    # the resumed log holds each step once (the killed run's steps past its checkpoint were dropped)
+    steps = step_records(tmp_path / "run")
+    assert [r["step"] for r in steps] == list(range(1, TOTAL_STEPS + 1))
+    assert [r["loss"] for r in steps] == [r["loss"] for r in step_records(reference_out)]
+    assert len(os.listdir(checkpoint.checkpoint_dir(tmp_path / "run"))) == 2  # the newest two
+
+
+@pytest.mark.slow
+def test_nan_loss_stops_with_a_clear_message_and_keeps_the_last_good_checkpoint(dataset, env, reference_run, tmp_path):
+    out = tmp_path / "nan"
+    # Adam moves every weight by about lr: with lr 1e30 the first update blows the network up. The rates live in
+    # the optimiser state, so this run reuses the reference run's compiled step.
+    args = ["--data-root", dataset, *TINY, "--no-eval", "--out", str(out), "--lr", "1e30", "--lr-feat", "1e30"]
+    process = launch([*args, "--save-every", "1"], env, tmp_path / "nan.log")
+    assert process.wait(timeout=600) == 3
+    err = (tmp_path / "nan.log").read_text()
+    assert "non-finite loss" in err and "the step was discarded" in err
+    assert f"Last good checkpoint: {checkpoint.latest(out)}" in err
+    params, state, _, meta = load_latest(out)
+    assert f"at step {meta['step'] + 1} " in err
+    assert all(np.isfinite(v).all() for v in model.flatten({"p": params, "s": state}).values())
+    logged = records(out)
+    assert logged[-1]["kind"] == "error" and max(r.get("step", 0) for r in logged) == meta["step"]
+
+
+@pytest.mark.slow
+def test_demo_path_reports_seen_and_unseen_classes_and_evaluate_reads_its_weights(dataset, reference_run, tmp_path):
+    out, console = reference_run
+    for expected in ("seen classes", "unseen classes", "prior-only baseline", "chance: uniformly random rotations"):
+        assert expected in console
+    assert "epoch 1: train loss" in console and "val acc30" in console  # validation after the first epoch
+    for name in ("train.log", "metrics.jsonl", "curves.png", "eval.png", "eval.json", "weights.safetensors"):
+        assert (out / name).stat().st_size > 0, name
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    epochs = [r for r in records if r["kind"] == "epoch"]
+    assert len(epochs) == 1 and {"train_loss", "train_acc30", "val_acc30", "val_mederr"} <= set(epochs[0])
+    report = json.loads((out / "eval.json").read_text())
+    assert set(report["groups"]) == {"seen", "unseen"}
+    assert set(report["groups"]["unseen"]["summary"]["classes"]) <= set(synthetic.UNSEEN_CLASSES)
+    assert report["chance_acc30_uniform"] == pytest.approx(0.0075, abs=5e-5)
+
+    eval_out = tmp_path / "eval"
+    args = ["--weights", str(out / "weights.safetensors"), "--dataset", "synthetic", "--data-root", dataset]
+    assert evaluate.main([*args, "--out", str(eval_out), "--workers", "1"]) == 0
+    evaluated = json.loads((eval_out / "eval.json").read_text())
+    assert evaluated["image_size"] == 32  # read from the weights file's metadata
+    # evaluate.py on the validation rows gives train.py's final figures
+    groups = report["groups"]
+    final = {**groups["seen"]["summary"]["classes"], **groups["unseen"]["summary"]["classes"]}
+    assert evaluated["summary"]["classes"].keys() == final.keys()
+    for name, row in evaluated["summary"]["classes"].items():
+        assert row["acc30"] == pytest.approx(final[name]["acc30"])
+        assert row["mederr"] == pytest.approx(final[name]["mederr"], abs=1e-3)
+    assert (eval_out / "eval.png").stat().st_size > 0
+
+
+def test_chance_level_is_the_volume_of_a_30_degree_ball_in_so3():
+    # Monte Carlo: angles of uniformly random rotations (uniform quaternions) within 30°
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(200_000, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    angles = np.degrees(2 * np.arccos(np.clip(np.abs(q[:, 0]), 0, 1)))
+    assert evaluate.uniform_chance_acc(30.0) == pytest.approx(np.mean(angles <= 30.0), abs=1e-3)
+    assert evaluate.uniform_chance_acc(180.0) == pytest.approx(1.0)
+
+
+def test_missing_synthetic_set_is_built(tmp_path):
+    root = tmp_path / "built"
+    log = train.RunLog(str(tmp_path / "run"), enabled=False)
+    train.ensure_synthetic(str(root / "annotations.csv"), str(root), 12, log)
+    assert (root / "annotations.csv").exists() and len(os.listdir(root / "images")) == 12
+
+
+def test_bad_arguments_are_clear_errors(dataset, tmp_path, capsys):
+    out = str(tmp_path / "bad")
+    assert train.main(["--dataset", "nowhere.csv", "--out", out]) == 1
+    assert "neither a dataset name" in capsys.readouterr().err
+    assert train.main(["--dataset", "synthetic", "--data-root", dataset, "--bs", "1000", "--out", out]) == 1
+    assert "fewer than one batch of 1000" in capsys.readouterr().err
+    pix3d_root = tmp_path / "pix3d"
+    pix3d_root.mkdir()
+    (pix3d_root / "Pix3D.csv").write_text((Path(dataset) / "annotations.csv").read_text())
+    assert train.main(["--dataset", "pix3d", "--data-root", str(pix3d_root), "--out", out]) == 1
+    assert "Pix3D is test-only" in capsys.readouterr().err
