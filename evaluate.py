@@ -133,6 +133,15 @@ def uniform_chance_acc(theta_deg: float = 30.0) -> float:
     return (theta - math.sin(theta)) / math.pi
 
 
+def uniform_chance_median_deg() -> float:
+    """Median rotation error of uniformly random rotations: the θ with (θ − sin θ)/π = 1/2 (about 132.3°)."""
+    low, high = 0.0, math.pi
+    for _ in range(60):  # bisection; the CDF is increasing on [0, π]
+        mid = 0.5 * (low + high)
+        low, high = (mid, high) if (mid - math.sin(mid)) / math.pi < 0.5 else (low, mid)
+    return math.degrees(0.5 * (low + high))
+
+
 def mean_pose_baseline(train_angles, eval_table):
     """Summary of always predicting one pose: the rotation minimising the summed squared chordal distance to
     the training rotations (projection of their mean matrix onto SO(3)). A prior-only baseline."""

@@ -46,10 +46,10 @@ DEMO = {
     "data_root": os.path.join("data", "synthetic"),
     "arch": "resnet18",
     "bs": 32,
-    "epochs": 4,
+    "epochs": 3,
     "lr": 1e-3,
     "lr_feat": 1e-3,
-    "lr_step": 4,
+    "lr_step": 3,
     "image_size": 32,
     "out": os.path.join("runs", "demo"),
     "workers": 2,
@@ -434,10 +434,33 @@ def train(args, log: RunLog) -> int:
         last_saved = checkpoint.save(args.out, params=host_params, state=host_state, opt_state=host_opt, meta=meta)
 
     start_time = time.perf_counter()
+
+    def finish_step(done_step, metrics, sums):
+        """Check, report and log the metrics of step `done_step` (1-based); returns the images/s so far."""
+        metrics = {k: float(v) for k, v in ts.unreplicate(metrics).items()}
+        epoch_of, in_epoch = (done_step - 1) // per_epoch, (done_step - 1) % per_epoch + 1
+        if metrics["finite"] != 1.0:
+            raise NonFiniteLoss(
+                f"non-finite loss ({metrics['loss']}) or gradient (norm {metrics['grad_norm']}) at step {done_step} "
+                f"(epoch {epoch_of + 1}, batch {in_epoch} of {per_epoch}); the step was discarded. "
+                f"Last good checkpoint: {last_saved or 'none'}"
+            )
+        rate = progress.update(done_step, epoch_of, args.epochs, in_epoch, per_epoch, metrics)
+        lr_now = args.lr * (0.1 if done_step - 1 >= decay_step else 1.0)
+        elapsed = round(time.perf_counter() - start_time, 3)
+        log.record(
+            {"kind": "step", "step": done_step, "epoch": epoch_of + 1, "lr": lr_now, "time_s": elapsed}
+            | _rounded(metrics)
+        )
+        for name in ("loss", "loss_angle", "loss_nce", "acc30"):
+            sums[name] = sums.get(name, 0.0) + metrics[name]
+        sums["count"] = sums.get("count", 0) + 1
+        return rate
+
     epoch = step // per_epoch
     while step < total_steps:
         epoch = step // per_epoch
-        sums, count, rate = {}, 0, math.nan
+        sums, rate = {}, math.nan
         batches = loader.train_batches(
             train_rows,
             root,
@@ -453,38 +476,25 @@ def train(args, log: RunLog) -> int:
             process_count=process_count,
         )
         with batches:
+            # Metrics are read one step late, so the host prepares batch n+1 while the devices run step n.
+            # The step whose metrics are checked last is always the one a checkpoint or validation will see.
+            pending = None
             for batch in batches:
                 device_batch = ts.device_batch(batch, len(devices), flip=args.flip, rotate=bool(args.rot))
                 *new_replicated, metrics = p_step(*replicated, device_batch)
-                metrics = {k: float(v) for k, v in ts.unreplicate(metrics).items()}
-                if metrics["finite"] != 1.0:
-                    raise NonFiniteLoss(
-                        f"non-finite loss ({metrics['loss']}) or gradient (norm {metrics['grad_norm']}) at step "
-                        f"{step + 1} (epoch {epoch + 1}, batch {step - epoch * per_epoch + 1} of {per_epoch}); "
-                        f"the step was discarded. Last good checkpoint: {last_saved or 'none'}"
-                    )
                 replicated = tuple(new_replicated)
+                if pending is not None:
+                    rate = finish_step(*pending, sums)
                 step += 1
-                lr_now = args.lr * (0.1 if step - 1 >= decay_step else 1.0)
-                rate = progress.update(step, epoch, args.epochs, step - epoch * per_epoch, per_epoch, metrics)
-                elapsed = round(time.perf_counter() - start_time, 3)
-                log.record(
-                    {
-                        "kind": "step",
-                        "step": step,
-                        "epoch": epoch + 1,
-                        "lr": lr_now,
-                        "time_s": elapsed,
-                        **_rounded(metrics),
-                    }
-                )
-                for name in ("loss", "loss_angle", "loss_nce", "acc30"):
-                    sums[name] = sums.get(name, 0.0) + metrics[name]
-                count += 1
-                if args.save_every and step % args.save_every == 0:
-                    save(step)
+                pending = (step, metrics)
+                if (args.save_every and step % args.save_every == 0) or step >= total_steps or step % per_epoch == 0:
+                    rate = finish_step(*pending, sums)
+                    pending = None
+                    if args.save_every and step % args.save_every == 0:
+                        save(step)
                 if step >= total_steps:
                     break
+        count = sums.pop("count", 0)
         progress.end_line()
         if step % per_epoch == 0 and count:  # a whole epoch is done: validate and checkpoint
             entry = {"kind": "epoch", "step": step, "epoch": epoch + 1, "images_per_s": rate}
@@ -549,7 +559,8 @@ def final_report(kind, params, state, train_rows, val_rows, root, args, log: Run
     else:
         groups = {"val": val_rows}
     chance = ev.uniform_chance_acc(30.0)
-    summaries, report = {}, {"chance_acc30_uniform": chance, "groups": {}}
+    summaries, report = {}, {"chance_acc30_uniform": chance, "chance_mederr_uniform": ev.uniform_chance_median_deg()}
+    report["groups"] = {}
     train_angles = tables.angles_of(train_rows)
     for name, rows in groups.items():
         if tables.num_rows(rows) == 0:
@@ -563,7 +574,10 @@ def final_report(kind, params, state, train_rows, val_rows, root, args, log: Run
             f"  prior-only baseline (always the training set's mean pose): acc30 {prior['mean']['acc30']:.3f}, "
             f"mederr {prior['mean']['mederr']:.1f}° (class means)"
         )
-    log.info(f"chance: uniformly random rotations have acc30 = (θ - sin θ)/π at θ = 30° = {chance:.4f}")
+    log.info(
+        f"chance: uniformly random rotations have acc30 = (θ - sin θ)/π at θ = 30° = {chance:.4f} "
+        f"and mederr {ev.uniform_chance_median_deg():.1f}°"
+    )
     paper = ev.read_paper_tables(None) if kind in ev.PAPER_KEYS else None
     reference = ev.paper_rows(paper, kind) if paper else {}
     if reference and "val" in summaries:

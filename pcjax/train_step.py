@@ -232,17 +232,27 @@ def _shared_pmap_step(frozen: bool, weight_decay: float, config: StepConfig):
 # ------------------------------------------------------------------------------------------- device plumbing
 
 
+def _device_axis_sharding(devices):
+    mesh = jax.sharding.Mesh(np.array(devices), (AXIS,))
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(AXIS))
+
+
 def replicate(tree, devices=None):
     """Copy every leaf onto each local device: leaves get a leading axis of len(devices), sharded along it."""
     devices = list(devices or jax.local_devices())
-    mesh = jax.sharding.Mesh(np.array(devices), (AXIS,))
-    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(AXIS))
+    sharding = _device_axis_sharding(devices)
 
     def put(x):
         x = np.asarray(x)
         return jax.device_put(np.broadcast_to(x, (len(devices), *x.shape)), sharding)
 
     return jax.tree.map(put, tree)
+
+
+def shard(tree, devices=None):
+    """Put leaves with a leading device axis (e.g. a `device_batch`) on the local devices, slice k on device k."""
+    devices = list(devices or jax.local_devices())
+    return jax.device_put(tree, _device_axis_sharding(devices))
 
 
 def unreplicate(tree):

@@ -162,6 +162,7 @@ def test_chance_level_is_the_volume_of_a_30_degree_ball_in_so3():
     angles = np.degrees(2 * np.arccos(np.clip(np.abs(q[:, 0]), 0, 1)))
     assert evaluate.uniform_chance_acc(30.0) == pytest.approx(np.mean(angles <= 30.0), abs=1e-3)
     assert evaluate.uniform_chance_acc(180.0) == pytest.approx(1.0)
+    assert evaluate.uniform_chance_median_deg() == pytest.approx(np.median(angles), abs=0.5)
 
 
 def test_missing_synthetic_set_is_built(tmp_path):
