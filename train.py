@@ -40,7 +40,8 @@ REFERENCE = {
     "workers": 4,
 }
 # The demo: ResNet-18 from scratch on the synthetic set at 32 px (layer4 then works on 1x1 maps; XLA's CPU
-# convolutions are slow on 2x2 ones, i.e. 33-64 px inputs), a higher learning rate for random weights.
+# convolutions are slow on 2x2 ones, i.e. 33-64 px inputs), a higher learning rate for random weights, the full
+# recipe otherwise; 3 epochs of 79 steps take about 5 minutes on 2 CPU cores (about 25 images/s).
 DEMO = {
     "dataset": "synthetic",
     "data_root": os.path.join("data", "synthetic"),
@@ -310,15 +311,15 @@ def initial_model(args, key, log: RunLog):
 
     from pcjax import model, resnet
 
-    # one compiled init instead of a few hundred eagerly dispatched ops (seconds on CPU)
-    params, state = jax.jit(model.init, static_argnums=1)(key, args.arch)
-    if not args.init:
-        return params, state
-    loaded_params, loaded_state = model.load(args.init)
+    loaded_params, loaded_state = model.load(args.init) if args.init else ({}, {})
     if "encoder" in loaded_params:
         arch = resnet.arch_of(loaded_params["encoder"])
         if arch != args.arch:
             raise ValueError(f"--init {args.init} holds a {arch} encoder but --arch is {args.arch}")
+    # one compiled init instead of a few hundred eagerly dispatched ops (seconds on CPU)
+    params, state = jax.jit(model.init, static_argnums=1)(key, args.arch)
+    if not args.init:
+        return params, state
     for name in loaded_params:
         if name not in params:
             raise ValueError(f"--init {args.init}: unexpected part {name!r} (expected encoder and/or head)")

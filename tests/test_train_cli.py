@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 from cli_runs import REPO, launch, records, subprocess_env
@@ -183,3 +184,49 @@ def test_bad_arguments_are_clear_errors(dataset, tmp_path, capsys):
     (pix3d_root / "Pix3D.csv").write_text((Path(dataset) / "annotations.csv").read_text())
     assert train.main(["--dataset", "pix3d", "--data-root", str(pix3d_root), "--out", out]) == 1
     assert "Pix3D is test-only" in capsys.readouterr().err
+
+
+def test_init_weights_replace_the_parts_they_hold(tmp_path):
+    # an encoder-only weights file (as `python -m convert` writes from MoCo): encoder from the file, head random
+    log = train.RunLog(str(tmp_path / "run"), enabled=False)
+    random = train.parse_args(["--dataset", "synthetic", "--arch", "resnet18"])
+    params, state = train.initial_model(random, jax.random.key(3), log)
+    encoder_only = tmp_path / "encoder.safetensors"
+    model.save(encoder_only, {"encoder": params["encoder"]}, {"encoder": state["encoder"]})
+    args = train.parse_args(["--dataset", "synthetic", "--arch", "resnet18", "--init", str(encoder_only)])
+    got_params, got_state = train.initial_model(args, jax.random.key(4), log)
+    for got, want in ((got_params["encoder"], params["encoder"]), (got_state["encoder"], state["encoder"])):
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert got_params["head"].keys() == params["head"].keys()
+    assert not np.array_equal(got_params["head"]["fc_cls_azi"]["weight"], params["head"]["fc_cls_azi"]["weight"])
+
+    wrong_arch = train.parse_args(["--dataset", "synthetic", "--arch", "resnet50", "--init", str(encoder_only)])
+    with pytest.raises(ValueError, match="holds a resnet18 encoder but --arch is resnet50"):
+        train.initial_model(wrong_arch, jax.random.key(4), log)
+
+
+def test_paper_figures_sit_beside_ours():
+    paper = {
+        "pascal3d": {
+            "classes": ["aeroplane", "bus"],
+            "rows": {
+                "PoseContrast": {"acc30": [0.85, 0.97], "acc30_mean": 0.91, "mederr": [10.0, 2.8], "mederr_mean": 6.4},
+                "StarMap": {"acc30": [0.82, 0.97], "acc30_mean": 0.9},
+            },
+        }
+    }
+    rows = evaluate.paper_rows(paper, "pascal3d")
+    assert list(rows) == ["PoseContrast"]  # only the paper's own rows
+    assert rows["PoseContrast"]["bus"] == {"acc30": 0.97, "mederr": 2.8}
+    assert rows["PoseContrast"]["mean"] == {"acc30": 0.91, "mederr": 6.4}
+    ours = {
+        "classes": {"aeroplane": {"n": 3, "acc30": 0.5, "mederr": 31.0}, "bus": {"n": 2, "acc30": 1.0, "mederr": 4.0}},
+        "mean": {"acc30": 0.75, "mederr": 17.5},
+        "global": {"n": 5, "acc30": 0.7, "mederr": 20.0},
+    }
+    lines = evaluate.side_by_side(ours, rows).splitlines()
+    bus = next(line for line in lines if line.startswith("bus"))
+    assert bus.split() == ["bus", "1.000", "4.0", "|", "0.97", "2.8"]
+    assert next(line for line in lines if line.startswith("global")).split()[-2:] == ["-", "-"]
+    assert evaluate.paper_rows(paper, "synthetic") == {}
