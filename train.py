@@ -155,7 +155,10 @@ def init_distributed(args) -> None:
 
     jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU-only runs need cross-process collectives
     jax.distributed.initialize(
-        coordinator_address=args.coordinator, num_processes=args.num_processes, process_id=args.process_id
+        coordinator_address=args.coordinator,
+        num_processes=args.num_processes,
+        process_id=args.process_id,
+        shutdown_timeout_seconds=3600,  # the others wait at exit while process 0 runs the final evaluation
     )
 
 
