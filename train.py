@@ -39,9 +39,8 @@ REFERENCE = {
     "out": None,
     "workers": 4,
 }
-# The demo: ResNet-18 from scratch on the synthetic set at 32 px (layer4 then works on 1x1 maps; XLA's CPU
-# convolutions are slow on 2x2 ones, i.e. 33-64 px inputs), a higher learning rate for random weights, the full
-# recipe otherwise; 3 epochs of 79 steps take about 5 minutes on 2 CPU cores (about 25 images/s).
+# The demo: ResNet-18 from scratch on the synthetic set at 64 px, a higher learning rate for random weights, the
+# full recipe otherwise; 3 epochs of 79 steps take a few minutes on 2 CPU cores.
 DEMO = {
     "dataset": "synthetic",
     "data_root": os.path.join("data", "synthetic"),
@@ -51,7 +50,7 @@ DEMO = {
     "lr": 1e-3,
     "lr_feat": 1e-3,
     "lr_step": 3,
-    "image_size": 32,
+    "image_size": 64,
     "out": os.path.join("runs", "demo"),
     "workers": 2,
 }

@@ -21,14 +21,23 @@ def conv2d_init(key, in_channels: int, out_channels: int, kernel_size: int):
     return {"weight": weight}, {}
 
 
+# XLA's CPU convolution is pathologically slow when the output map is tiny (2x2 maps of a ResNet's last stages at
+# 32-64 px inputs: ~15x slower than 3x3 maps); there an explicit patches + matmul is several times faster.
+_PATCHES_MAX_OUTPUT_PIXELS = 4
+
+
 def conv2d(x, weight, *, stride: int = 1, padding: int = 0):
     """x: (N, H, W, C_in), weight: (kH, kW, C_in, C_out) -> (N, H', W', C_out); zero padding on each side as torch."""
+    kh, kw, cin, cout = weight.shape
+    out_pixels = ((x.shape[1] + 2 * padding - kh) // stride + 1) * ((x.shape[2] + 2 * padding - kw) // stride + 1)
+    pads = ((padding, padding), (padding, padding))
+    if kh * kw > 1 and out_pixels <= _PATCHES_MAX_OUTPUT_PIXELS and jax.default_backend() == "cpu":
+        patches = jax.lax.conv_general_dilated_patches(
+            x, (kh, kw), (stride, stride), pads, dimension_numbers=("NHWC", "HWIO", "NHWC")
+        )  # (N, H', W', C_in * kH * kW), channel-major
+        return patches @ jnp.transpose(weight, (2, 0, 1, 3)).reshape(cin * kh * kw, cout).astype(x.dtype)
     return jax.lax.conv_general_dilated(
-        x,
-        weight.astype(x.dtype),
-        window_strides=(stride, stride),
-        padding=((padding, padding), (padding, padding)),
-        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        x, weight.astype(x.dtype), (stride, stride), pads, dimension_numbers=("NHWC", "HWIO", "NHWC")
     )
 
 

@@ -20,10 +20,11 @@ def _nhwc(t):
     return t.detach().numpy().transpose(0, 2, 3, 1)
 
 
+@pytest.mark.parametrize("hw", [(13, 11), (2, 2), (4, 3)])  # small maps take the patches + matmul path on CPU
 @pytest.mark.parametrize("stride,padding,k", [(1, 0, 1), (2, 3, 7), (2, 1, 3), (1, 1, 3)])
-def test_conv2d_matches_torch(stride, padding, k):
+def test_conv2d_matches_torch(stride, padding, k, hw):
     rng = np.random.default_rng(k * 10 + stride)
-    x = rng.normal(size=(2, 13, 11, 5)).astype(np.float32)
+    x = rng.normal(size=(2, *hw, 5)).astype(np.float32)
     w = rng.normal(size=(7, 5, k, k)).astype(np.float32)  # torch OIHW
     want = torch.nn.functional.conv2d(_nchw(x), torch.from_numpy(w), stride=stride, padding=padding)
     got = nn.conv2d(jnp.asarray(x), jnp.asarray(w.transpose(2, 3, 1, 0)), stride=stride, padding=padding)
