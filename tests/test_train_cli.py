@@ -24,9 +24,9 @@ from pcjax import checkpoint, model  # noqa: E402
 from pcjax.data import synthetic  # noqa: E402
 
 TOTAL_STEPS = 9
-# The demo's settings (synthetic set, ResNet-18, 32 px, lr 1e-3) shrunk to batch 4 and 9 steps over 2 epochs of
+# The demo's settings (synthetic set, ResNet-18, lr 1e-3) shrunk to 32 px, batch 4 and 9 steps over 2 epochs of
 # about 6 steps, lr / 10 from epoch 2: the run crosses an epoch boundary (validation, checkpoint) and the decay.
-TINY = ["--demo", "--bs", "4", "--epochs", "2", "--lr-step", "2", "--steps", str(TOTAL_STEPS)]
+TINY = ["--demo", "--image-size", "32", "--bs", "4", "--epochs", "2", "--lr-step", "2", "--steps", str(TOTAL_STEPS)]
 TINY += ["--save-every", "3", "--workers", "1"]
 
 
