@@ -39,18 +39,18 @@ REFERENCE = {
     "out": None,
     "workers": 4,
 }
-# The demo: ResNet-18 from scratch on the synthetic set at 64 px, a higher learning rate for random weights, the
-# full recipe otherwise; 3 epochs of 79 steps take a few minutes on 2 CPU cores.
+# The demo: ResNet-18 from scratch on the synthetic set at 32 px, a higher learning rate for random weights, the
+# full recipe otherwise (lr / 10 for the last two epochs); 6 epochs of 79 steps take about 5 minutes on 2 CPU cores.
 DEMO = {
     "dataset": "synthetic",
     "data_root": os.path.join("data", "synthetic"),
     "arch": "resnet18",
     "bs": 32,
-    "epochs": 3,
+    "epochs": 6,
     "lr": 1e-3,
     "lr_feat": 1e-3,
-    "lr_step": 3,
-    "image_size": 64,
+    "lr_step": 5,
+    "image_size": 32,
     "out": os.path.join("runs", "demo"),
     "workers": 2,
 }
