@@ -62,7 +62,7 @@ def read_torch_file(path):
             raise UnsafeCheckpointError(
                 f"{path}: refused: the file stores a pickled Python object ({found.group(1)}), and loading it would "
                 "run arbitrary code; only tensors and plain containers are accepted (weights_only=True). If you "
-                "trust the file, re-save its tensors: torch.save(torch.load(p, weights_only=False)['state_dict'], q)"
+                "trust the file, load it yourself in PyTorch and re-save just its state_dict of tensors"
             ) from None
         raise NotACheckpointError(f"{path}: not a torch checkpoint (unreadable pickle data)") from None
     except EOFError:
