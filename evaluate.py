@@ -219,7 +219,7 @@ def bar_chart(path: str, summaries: dict, title: str, paper: dict | None = None)
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pcjax.model import atomic_write_bytes
+    from pcjax.files import save_figure_png
 
     classes = [c for s in summaries.values() for c in s["classes"]] + ["mean"]
     x = np.arange(len(classes))
@@ -241,16 +241,11 @@ def bar_chart(path: str, summaries: dict, title: str, paper: dict | None = None)
     axes[0].legend(fontsize=7)
     axes[0].set_title(title)
     fig.tight_layout()
-    import io
-
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=100)
-    plt.close(fig)
-    atomic_write_bytes(path, buffer.getvalue())
+    save_figure_png(fig, path)
 
 
 def write_json(path: str, obj) -> None:
-    from pcjax.model import atomic_write_bytes
+    from pcjax.files import atomic_write_bytes
 
     atomic_write_bytes(path, json.dumps(obj, indent=1).encode())
 

@@ -200,7 +200,7 @@ class RunLog:
             return
         self._metrics.close()
         kept = [line for line in _read_lines(self.metrics_path) if json.loads(line).get("step", 0) <= step]
-        from pcjax.model import atomic_write_bytes
+        from pcjax.files import atomic_write_bytes
 
         atomic_write_bytes(self.metrics_path, "".join(line + "\n" for line in kept).encode())
         self._metrics = open(self.metrics_path, "a")
@@ -595,11 +595,10 @@ def plot_curves(metrics_path: str, png_path: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
-    import io
 
     import matplotlib.pyplot as plt
 
-    from pcjax.model import atomic_write_bytes
+    from pcjax.files import save_figure_png
 
     records = [json.loads(line) for line in _read_lines(metrics_path)]
     steps = [r for r in records if r.get("kind") == "step"]
@@ -624,10 +623,7 @@ def plot_curves(metrics_path: str, png_path: str) -> None:
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=8)
     fig.tight_layout()
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=100)
-    plt.close(fig)
-    atomic_write_bytes(png_path, buffer.getvalue())
+    save_figure_png(fig, png_path)
 
 
 def main(argv=None) -> int:

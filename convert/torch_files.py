@@ -78,7 +78,7 @@ def read_torch_file(path):
 
 def write_torch_file(path, obj) -> None:
     """torch.save(obj) to path atomically (temporary file in the same folder, then rename)."""
-    from pcjax.model import atomic_write_bytes
+    from pcjax.files import atomic_write_bytes
 
     buffer = io.BytesIO()
     torch.save(obj, buffer)

@@ -6,14 +6,13 @@ Weights files are safetensors with flat dotted keys (`params.encoder.layer1.0.co
 """
 
 import json
-import os
-import tempfile
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from pcjax import head, resnet
+from pcjax.files import atomic_write_bytes
 from pcjax.pose import decode_bins
 
 FORMAT = "pcjax-weights-v1"
@@ -74,23 +73,6 @@ def unflatten(flat: dict) -> dict:
             node = node.setdefault(part, {})
         node[leaf] = value
     return tree
-
-
-def atomic_write_bytes(path, data: bytes) -> None:
-    """Write bytes to path via a temporary file in the same folder and a rename: readers never see half a file."""
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def save(path, params, state, metadata: dict | None = None) -> None:

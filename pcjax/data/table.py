@@ -11,11 +11,14 @@ evaluation filters (plus zero-shot / few-shot helpers); validate_images checks i
 """
 
 import csv
+import io
 import math
 import os
 import uuid
 
 import numpy as np
+
+from pcjax.files import atomic_write_bytes
 
 COLUMNS = (
     "source",
@@ -227,7 +230,7 @@ def read_table(path, root=None):
 
 
 def write_table(path, table) -> None:
-    """Write `table` as CSV with columns COLUMNS, atomically (temp file in the same folder + os.replace)."""
+    """Write `table` as CSV with columns COLUMNS, atomically (pcjax.files.atomic_write_bytes)."""
     missing = [name for name in COLUMNS if name not in table]
     if missing:
         raise TableError(f"{path}: table to write lacks columns {missing}")
@@ -235,20 +238,12 @@ def write_table(path, table) -> None:
     for name in COLUMNS:
         if len(table[name]) != n:
             raise TableError(f"{path}: column {name!r} has {len(table[name])} rows, expected {n}")
-    folder, name = os.path.split(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    temp = os.path.join(folder, f".{name}.tmp-{os.getpid()}-{uuid.uuid4().hex}")
-    try:
-        with open(temp, "x", newline="", encoding="utf-8") as handle:
-            writer = csv.writer(handle)
-            writer.writerow(COLUMNS)
-            cells = [_format_column(name, table[name]) for name in COLUMNS]
-            writer.writerows(zip(*cells, strict=True))
-        os.replace(temp, path)
-    except BaseException:
-        if os.path.exists(temp):
-            os.remove(temp)
-        raise
+    buffer = io.StringIO(newline="")
+    writer = csv.writer(buffer)
+    writer.writerow(COLUMNS)
+    cells = [_format_column(name, table[name]) for name in COLUMNS]
+    writer.writerows(zip(*cells, strict=True))
+    atomic_write_bytes(path, buffer.getvalue().encode("utf-8"))
 
 
 def _format_column(name: str, values):
