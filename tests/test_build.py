@@ -108,19 +108,34 @@ def row_dicts(table):
 
 
 def test_pascal3d_rows(pascal_root):
-    table, counts = build.build_pascal3d(pascal_root, classes=("car", "chair"))
+    table, report = build.build_pascal3d(pascal_root, classes=("car", "chair"))
     rows = row_dicts(table)
     key = [(r["source"], r["set"], r["cls_name"], r["im_name"], r["object"]) for r in rows]
     assert key == [
         ("imagenet", "train", "car", "n001", 0),
         ("imagenet", "train", "car", "n001", 2),
+        ("imagenet", "train", "car", "n002", 0),
         ("imagenet", "train", "car", "n002", 1),
         ("imagenet", "train", "chair", "n100", 0),
         ("pascal", "train", "car", "2008_000002", 0),
         ("pascal", "train", "chair", "2008_000003", 0),
         ("pascal", "val", "car", "2008_000001", 0),
     ]
-    assert counts == {"images": 6, "rows": 7, "skipped_zero_viewpoint": 1}
+    assert report == {
+        "dataset": "pascal3d",
+        "strict": False,
+        "images": 6,
+        "images_skipped": {},
+        "rows": 8,
+        "dropped": {"no_viewpoint": 0},
+        "kept_questionable": {
+            "zero_viewpoint": 1,
+            "empty_box": 0,
+            "elevation_out_of_range": 0,
+            "azimuth_out_of_range": 0,
+            "inplane_rotation_out_of_range": 0,
+        },
+    }
     first = rows[0]
     # fine viewpoint wins over coarse; 1-based MATLAB box truncated as the reference does
     assert (first["azimuth"], first["elevation"], first["inplane_rotation"]) == (30.5, 10.25, -3.5)
@@ -130,8 +145,8 @@ def test_pascal3d_rows(pascal_root):
     # empty fine azimuth -> coarse viewpoint; empty anchors -> no keypoints
     assert (rows[1]["azimuth"], rows[1]["elevation"], rows[1]["inplane_rotation"]) == (45.0, 15.0, 2.0)
     assert rows[1]["has_keypoints"] == 0
-    assert (rows[2]["difficult"], rows[2]["occluded"], rows[2]["elevation"]) == (1, 1, 90.0)
-    assert math.isnan(rows[6]["distance"])
+    assert (rows[3]["difficult"], rows[3]["occluded"], rows[3]["elevation"]) == (1, 1, 90.0)
+    assert math.isnan(rows[7]["distance"])
     assert tables.validate_images(table, pascal_root) == []
 
 
@@ -141,9 +156,53 @@ def test_pascal3d_selection_drops_difficult_and_elevation_90(pascal_root, tmp_pa
     tables.write_table(out, table)
     back = tables.read_table(out, root=pascal_root)
     train = tables.select(back, split="train")
-    assert list(train["im_name"]) == ["n001", "n001", "n100", "2008_000002", "2008_000003"]
+    assert list(train["im_name"]) == ["n001", "n001", "n002", "n100", "2008_000002", "2008_000003"]
     val = tables.select(back, split="val")
     assert list(val["im_name"]) == ["2008_000001"]
+
+
+def test_pascal3d_zero_viewpoint_is_kept_by_default_and_dropped_when_strict(pascal_root, tmp_path):
+    """The reference's all-zero test compares the text of MATLAB doubles ("0.0") with "0": it keeps these rows."""
+    table, report = build.build_pascal3d(pascal_root, classes=("car", "chair"))
+    zero = [r for r in row_dicts(table) if r["im_name"] == "n002" and r["object"] == 0]
+    assert len(zero) == 1 and (zero[0]["azimuth"], zero[0]["elevation"], zero[0]["inplane_rotation"]) == (0, 0, 0)
+    assert report["kept_questionable"]["zero_viewpoint"] == 1 and "zero_viewpoint" not in report["dropped"]
+    tables.write_table(tmp_path / "P.csv", table)
+    assert "n002" in tables.select(tables.read_table(tmp_path / "P.csv"), split="train")["im_name"]
+    strict_table, strict = build.build_pascal3d(pascal_root, classes=("car", "chair"), strict=True)
+    assert [(r["im_name"], r["object"]) for r in row_dicts(strict_table)].count(("n002", 0)) == 0
+    assert strict["dropped"]["zero_viewpoint"] == 1 and strict["kept_questionable"] == {}
+    assert (strict["strict"], strict["rows"]) == (True, report["rows"] - 1)
+
+
+def test_matlab_empty_boxes_and_out_of_range_angles_are_kept_by_default_dropped_when_strict(objectnet_root, tmp_path):
+    objects = [
+        mat_object("bed", [20.2, 5, 20.9, 40], viewpoint(10.0, 5.0, 0.0)),  # truncates to right == left
+        mat_object("bed", [1, 40.5, 30, 12], viewpoint(10.0, 5.0, 0.0)),  # lower < upper
+        mat_object("bed", [1, 2, 30, 40], viewpoint(10.0, 95.0, 0.0)),
+        mat_object("bed", [1, 2, 30, 40], viewpoint(400.0, 5.0, 0.0)),
+        mat_object("bed", [1, 2, 30, 40], viewpoint(10.0, 5.0, -200.0)),
+        mat_object("bed", [1, 2, 30, 40], viewpoint(0.0, 0.0, 0.0)),  # only Pascal3D+ has the all-zero rule
+    ]
+    write_record(str(objectnet_root / "Annotations" / "n04.mat"), "n04.JPEG", objects)
+    table, report = build.build_objectnet3d(objectnet_root)
+    test_rows = table["set"] == "test"
+    assert table["object"][test_rows].tolist() == [0, 1, 2, 3, 4, 5]
+    assert tables.boxes_of(table)[test_rows][:2].tolist() == [[20.0, 5.0, 20.0, 40.0], [1.0, 40.0, 30.0, 12.0]]
+    assert report["kept_questionable"] == {
+        "empty_box": 2,
+        "elevation_out_of_range": 1,
+        "azimuth_out_of_range": 1,
+        "inplane_rotation_out_of_range": 1,
+    }
+    tables.write_table(tmp_path / "O.csv", table)
+    rows, dropped = tables.select_with_counts(tables.read_table(tmp_path / "O.csv"), split="all")
+    assert dropped == {"empty_box": 2, "elevation_out_of_range": 1}
+    assert rows["object"][rows["set"] == "test"].tolist() == [3, 4, 5]
+    strict_table, strict = build.build_objectnet3d(objectnet_root, strict=True)
+    assert strict_table["object"][strict_table["set"] == "test"].tolist() == [5]
+    assert strict["dropped"] == {"no_viewpoint": 0, **report["kept_questionable"]}
+    assert strict["rows"] == report["rows"] - 5
 
 
 def test_pascal3d_coarse_fallback_when_fine_fields_are_absent(tmp_path):
@@ -156,9 +215,9 @@ def test_pascal3d_coarse_fallback_when_fine_fields_are_absent(tmp_path):
     main = root / "PASCAL" / "VOCdevkit" / "VOC2012" / "ImageSets" / "Main"
     os.makedirs(main)
     (main / "car_val.txt").write_text("")
-    table, counts = build.build_pascal3d(root, classes=("car",))
+    table, report = build.build_pascal3d(root, classes=("car",))
     assert tables.angles_of(table).tolist() == [[75.0, 30.0, -8.0]]
-    assert counts["rows"] == 1
+    assert report["rows"] == 1
 
 
 def test_pascal3d_errors_name_the_file(pascal_root):
@@ -218,14 +277,15 @@ def objectnet_root(tmp_path):
 
 
 def test_objectnet3d_rows_and_azimuth_wrap(objectnet_root):
-    table, counts = build.build_objectnet3d(objectnet_root)
+    table, report = build.build_objectnet3d(objectnet_root)
     rows = row_dicts(table)
     assert [(r["source"], r["set"], r["cls_name"], r["im_name"], r["object"]) for r in rows] == [
         ("object3d", "train", "bed", "n01", 0),
         ("object3d", "train", "sofa", "n01", 1),
         ("object3d", "val", "knife", "n03", 0),
     ]
-    assert counts == {"images": 4, "rows": 3, "skipped_missing_annotation": 1}
+    assert (report["images"], report["images_skipped"], report["rows"]) == (4, {"missing_annotation": 1}, 3)
+    assert report["dropped"] == {"no_viewpoint": 0} and set(report["kept_questionable"].values()) == {0}
     assert (rows[0]["azimuth"], rows[0]["elevation"], rows[0]["inplane_rotation"]) == (-30.0, 12.0, -10.0)
     assert (rows[0]["left"], rows[0]["right"], rows[0]["has_keypoints"]) == (4.0, 60.0, 1)
     assert rows[2]["has_keypoints"] == 0 and rows[2]["azimuth"] == -90.0  # coarse fallback
@@ -312,9 +372,9 @@ def pix3d_root(tmp_path):
 
 
 def test_pix3d_rows(pix3d_root):
-    table, counts = build.build_pix3d(pix3d_root)
+    table, report = build.build_pix3d(pix3d_root)
     rows = row_dicts(table)
-    assert counts == {"images": 3, "rows": 3}
+    assert (report["images"], report["rows"], report["dropped"]) == (3, 3, {})
     first = rows[0]
     assert (first["source"], first["set"], first["cls_name"], first["im_name"]) == (
         "ikea",
@@ -346,14 +406,30 @@ def test_pix3d_errors_name_the_entry(pix3d_root):
         build.build_pix3d(pix3d_root)
 
 
-def test_rows_failing_table_checks_are_skipped_and_counted(pix3d_root):
+def test_pix3d_questionable_rows_are_kept_by_default_and_dropped_when_strict(pix3d_root):
     entries = json.loads(pix3d_root.joinpath("pix3d.json").read_text())
     entries[0]["bbox"] = [50, 4, 50, 65]
     entries[1]["inplane_rotation"] = 4.0  # -229 degrees: outside [-180, 180]
     pix3d_root.joinpath("pix3d.json").write_text(json.dumps(entries))
-    table, counts = build.build_pix3d(pix3d_root)
-    assert counts == {"images": 3, "rows": 1, "skipped_bad_box": 1, "skipped_angle_out_of_range": 1}
-    assert list(table["im_name"]) == ["img/bed/0002.png"]
+    table, report = build.build_pix3d(pix3d_root)
+    assert tables.num_rows(table) == 3
+    assert report == {
+        "dataset": "pix3d",
+        "strict": False,
+        "images": 3,
+        "images_skipped": {},
+        "rows": 3,
+        "dropped": {},
+        "kept_questionable": {
+            "empty_box": 1,
+            "elevation_out_of_range": 0,
+            "azimuth_out_of_range": 0,
+            "inplane_rotation_out_of_range": 1,
+        },
+    }
+    strict_table, strict = build.build_pix3d(pix3d_root, strict=True)
+    assert list(strict_table["im_name"]) == ["img/bed/0002.png"]
+    assert strict["dropped"] == report["kept_questionable"] and strict["rows"] == 1
 
 
 def test_progress_is_reported_per_image(objectnet_root):
@@ -371,9 +447,28 @@ def test_command_line_writes_a_valid_table(pix3d_root, objectnet_root, tmp_path,
     assert list(tables.read_table(out)["cls_name"]) == ["bed", "sofa", "knife"]
     captured = capsys.readouterr()
     assert "images/s" in captured.err and "rows/s" in captured.err
-    assert "skipped_missing_annotation 1" in captured.out
+    assert "images 4 (skipped: missing_annotation 1), rows 3; dropped: no_viewpoint 0" in captured.out
     os.remove(objectnet_root / "Images" / "n03.JPEG")
     assert build.main(["objectnet3d", str(objectnet_root), "--out", str(out), "--check-images"]) == 1
     assert "row 3 (line 4): image" in capsys.readouterr().err
     assert build.main(["pix3d", str(tmp_path / "absent")]) == 1
     assert "pix3d.json: cannot read" in capsys.readouterr().err
+
+
+def test_command_line_prints_the_counts_and_writes_them_beside_the_table(pix3d_root, tmp_path, capsys):
+    entries = json.loads(pix3d_root.joinpath("pix3d.json").read_text())
+    entries[0]["bbox"] = [50, 4, 50, 65]
+    pix3d_root.joinpath("pix3d.json").write_text(json.dumps(entries))
+    assert build.main(["pix3d", str(pix3d_root)]) == 0
+    out = capsys.readouterr().out
+    assert "rows 3" in out and "kept but questionable: empty_box 1, elevation_out_of_range 0" in out
+    report = json.loads((pix3d_root / "Pix3D.build.json").read_text())
+    assert report == build.build_pix3d(pix3d_root)[1]
+    assert str(pix3d_root / "Pix3D.build.json") in out
+    csv_path = tmp_path / "strict" / "p.csv"
+    assert build.main(["pix3d", str(pix3d_root), "--strict", "--out", str(csv_path)]) == 0
+    out = capsys.readouterr().out
+    assert "rows 2" in out and "dropped: empty_box 1" in out
+    report = json.loads((tmp_path / "strict" / "p.build.json").read_text())
+    assert (report["strict"], report["rows"], report["dropped"]["empty_box"]) == (True, 2, 1)
+    assert sorted(os.listdir(tmp_path / "strict")) == ["p.build.json", "p.csv"]  # no temporary files left

@@ -28,27 +28,23 @@ def make_dataset(root, num_rows=NUM_ROWS, seed=0):
         cv2.imwrite(os.path.join(root, "images", name + ".jpg"), image)
         left, upper = int(rng.integers(0, width // 3)), int(rng.integers(0, height // 3))
         right, lower = int(rng.integers(left + 10, width + 1)), int(rng.integers(upper + 10, height + 1))
-        values = {
-            "source": "test",
-            "set": "train",
-            "cls_name": ["car", "chair"][row % 2],
-            "im_name": name,
-            "object": 1,
-            "cad_index": 1,
-            "truncated": 0,
-            "occluded": 0,
-            "difficult": 0,
-            "azimuth": float(rng.uniform(0, 360)),
-            "elevation": float(rng.uniform(-80, 80)),
-            "inplane_rotation": float(rng.uniform(-180, 180)),
-            "left": left,
-            "upper": upper,
-            "right": right,
-            "lower": lower,
-            "has_keypoints": 1,
-            "distance": 5.0,
-            "im_path": f"images/{name}.jpg",
-        }
+        values = tables.table_row(
+            source="test",
+            set="train",
+            cls_name=["car", "chair"][row % 2],
+            im_name=name,
+            object=1,
+            cad_index=1,
+            azimuth=float(rng.uniform(0, 360)),
+            elevation=float(rng.uniform(-80, 80)),
+            inplane_rotation=float(rng.uniform(-180, 180)),
+            left=left,
+            upper=upper,
+            right=right,
+            lower=lower,
+            distance=5.0,
+            im_path=f"images/{name}.jpg",
+        )
         for key, value in values.items():
             columns[key].append(value)
     path = os.path.join(root, "annotations.csv")

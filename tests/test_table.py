@@ -14,27 +14,27 @@ def random_table(rng, n, *, classes=("car", "chair", "bed"), sets=("train", "val
     """Valid table of n rows with random values (floats with many digits, to test exact round trips)."""
     left = rng.uniform(0, 100, n)
     upper = rng.uniform(0, 100, n)
-    return {
-        "source": np.array([source] * n),
-        "set": rng.choice(np.array(sets), n),
-        "cls_name": rng.choice(np.array(classes), n),
-        "im_name": np.array([f"im_{i:04d}" for i in range(n)]),
-        "object": rng.integers(0, 5, n),
-        "cad_index": np.array([str(v) for v in rng.integers(1, 10, n)]),
-        "truncated": rng.integers(0, 2, n),
-        "occluded": rng.integers(0, 2, n),
-        "difficult": rng.integers(0, 2, n),
-        "azimuth": rng.uniform(0, 360, n),
-        "elevation": rng.uniform(-90, 90, n),
-        "inplane_rotation": rng.uniform(-180, 180, n),
-        "left": left,
-        "upper": upper,
-        "right": left + rng.uniform(1, 50, n),
-        "lower": upper + rng.uniform(1, 50, n),
-        "has_keypoints": rng.integers(0, 2, n),
-        "distance": rng.uniform(1, 10, n),
-        "im_path": np.array([f"Images/dir/im_{i:04d}.jpg" for i in range(n)]),
-    }
+    return tables.table_row(
+        source=np.array([source] * n),
+        set=rng.choice(np.array(sets), n),
+        cls_name=rng.choice(np.array(classes), n),
+        im_name=np.array([f"im_{i:04d}" for i in range(n)]),
+        object=rng.integers(0, 5, n),
+        cad_index=np.array([str(v) for v in rng.integers(1, 10, n)]),
+        truncated=rng.integers(0, 2, n),
+        occluded=rng.integers(0, 2, n),
+        difficult=rng.integers(0, 2, n),
+        azimuth=rng.uniform(0, 360, n),
+        elevation=rng.uniform(-90, 90, n),
+        inplane_rotation=rng.uniform(-180, 180, n),
+        left=left,
+        upper=upper,
+        right=left + rng.uniform(1, 50, n),
+        lower=upper + rng.uniform(1, 50, n),
+        has_keypoints=rng.integers(0, 2, n),
+        distance=rng.uniform(1, 10, n),
+        im_path=np.array([f"Images/dir/im_{i:04d}.jpg" for i in range(n)]),
+    )
 
 
 def write_csv(path, header, rows):
@@ -45,29 +45,24 @@ def write_csv(path, header, rows):
 
 
 def valid_record(**changes):
-    record = {
-        "source": "pascal",
-        "set": "val",
-        "cls_name": "car",
-        "im_name": "2008_000001",
-        "object": "0",
-        "cad_index": "3",
-        "truncated": "0",
-        "occluded": "0",
-        "difficult": "0",
-        "azimuth": "30.5",
-        "elevation": "10",
-        "inplane_rotation": "-5",
-        "left": "10",
-        "upper": "20",
-        "right": "50",
-        "lower": "60",
-        "has_keypoints": "1",
-        "distance": "4.2",
-        "im_path": "Images/car_pascal/2008_000001.jpg",
-    }
-    record.update(changes)
-    return record
+    """CSV cell texts of a valid row, with `changes` (texts) applied."""
+    row = tables.table_row(
+        source="pascal",
+        set="val",
+        cls_name="car",
+        im_name="2008_000001",
+        cad_index=3,
+        azimuth=30.5,
+        elevation=10,
+        inplane_rotation=-5,
+        left=10,
+        upper=20,
+        right=50,
+        lower=60,
+        distance=4.2,
+        im_path="Images/car_pascal/2008_000001.jpg",
+    )
+    return {**{name: str(value) for name, value in row.items()}, **changes}
 
 
 def test_write_read_round_trip_is_exact(tmp_path):
@@ -143,14 +138,8 @@ BAD_CELLS = [
     ({"lower": "abc"}, "'lower' is not a number"),
     ({"truncated": "maybe"}, "'truncated' is not an integer"),
     ({"difficult": "0.5"}, "'difficult' is not an integer"),
-    ({"right": "10"}, r"right \(10.0\) <= left \(10.0\)"),
-    ({"right": "5"}, r"right \(5.0\) <= left"),
-    ({"lower": "19"}, r"lower \(19.0\) <= upper \(20.0\)"),
-    ({"azimuth": "361"}, "azimuth = 361.0 outside"),
-    ({"azimuth": "-400"}, "azimuth = -400.0 outside"),
-    ({"elevation": "90.5"}, "elevation = 90.5 outside"),
-    ({"elevation": "-91"}, "elevation = -91.0 outside"),
-    ({"inplane_rotation": "181"}, "inplane_rotation = 181.0 outside"),
+    ({"right": "inf"}, "'right' is not finite"),
+    ({"azimuth": "-inf"}, "'azimuth' is not finite"),
     ({"im_path": "/data/Images/a.jpg"}, "must be relative"),
     ({"im_path": "C:/data/a.jpg"}, "must be relative"),
     ({"im_path": "Images/../../etc/passwd"}, "escapes the dataset root"),
@@ -197,6 +186,48 @@ def test_missing_file_and_missing_root(tmp_path):
         tables.read_table(path, root=tmp_path / "absent")
 
 
+# Rows the reference's tables hold although training cannot use all of them: read_table accepts them
+REFERENCE_ROWS = [
+    {"azimuth": "0.0", "elevation": "0.0", "inplane_rotation": "0.0"},  # Pascal3D+ all-zero viewpoint
+    {"right": "10"},  # right == left
+    {"right": "5"},  # right < left
+    {"lower": "19"},  # lower < upper
+    {"azimuth": "361"},
+    {"azimuth": "-400"},
+    {"elevation": "90.5"},
+    {"elevation": "-91"},
+    {"inplane_rotation": "181"},
+]
+
+
+@pytest.mark.parametrize("changes", REFERENCE_ROWS)
+def test_read_table_accepts_rows_the_reference_keeps(tmp_path, changes):
+    path = tmp_path / "reference.csv"
+    write_csv(path, tables.COLUMNS, [[valid_record(**changes)[c] for c in tables.COLUMNS]])
+    table = tables.read_table(path)
+    for name, text in changes.items():
+        assert table[name].tolist() == [float(text)], name
+
+
+def test_table_row_fills_defaults_and_rejects_unknown_or_missing_columns():
+    required = {name: valid_record()[name] for name in tables.COLUMNS if name not in tables.ROW_DEFAULTS}
+    row = tables.table_row(**required)
+    assert list(row) == list(tables.COLUMNS)
+    assert {name: row[name] for name in tables.ROW_DEFAULTS} == {
+        "object": 0,
+        "truncated": 0,
+        "occluded": 0,
+        "difficult": 0,
+        "has_keypoints": 1,
+    }
+    assert tables.table_row(**required, difficult=1)["difficult"] == 1
+    with pytest.raises(TypeError, match=r"unknown columns \['colour'\]"):
+        tables.table_row(**required, colour="red")
+    without = {name: value for name, value in required.items() if name not in ("azimuth", "im_path")}
+    with pytest.raises(TypeError, match=r"missing columns \['azimuth', 'im_path'\]"):
+        tables.table_row(**without)
+
+
 # ----------------------------------------------------------------------------------------------
 # Selections, against a plain per-row reading of the reference's filters
 
@@ -236,6 +267,32 @@ def test_select_matches_reference_filters(split):
         np.testing.assert_array_equal(chosen["im_name"], table["im_name"][expected])
     selected = tables.select(table, split=split)
     assert (selected["difficult"] == 0).all() and (selected["elevation"] != 90).all()
+
+
+def test_select_drops_empty_boxes_and_unencodable_elevations_and_counts_them():
+    rng = np.random.default_rng(10)
+    table = random_table(rng, 200)
+    table["difficult"][:] = 0
+    table["right"][:5] = table["left"][:5]  # empty boxes
+    table["lower"][5:8] = table["upper"][5:8] - 1.0
+    table["elevation"][8:12] = [90.5, -91.0, 120.0, -90.0 - 1e-3]  # outside the 12 elevation bins
+    table["elevation"][12:14] = [90.0 - 1e-9, -90.0]  # edges: usable (90.0 - 1e-9 is not the reference's 90)
+    table["right"][8] = table["left"][8]  # both problems: counted once, as an empty box
+    table["azimuth"][14:16] = [400.0, -380.0]  # periodic: kept
+    table["inplane_rotation"][16] = 200.0
+    rows, dropped = tables.select_with_counts(table, split="all")
+    assert dropped == {"empty_box": 9, "elevation_out_of_range": 3}
+    np.testing.assert_array_equal(rows["im_name"], table["im_name"][12:])
+    np.testing.assert_array_equal(tables.select(table, split="all")["im_name"], rows["im_name"])
+    train, dropped_train = tables.select_with_counts(table, split="train")
+    usable_train = table["set"][12:] == "train"
+    np.testing.assert_array_equal(train["im_name"], table["im_name"][12:][usable_train])
+    assert sum(dropped_train.values()) == int((table["set"][:12] == "train").sum())
+    table["cls_name"][:14] = "pen"  # 2 usable pen rows: k-shot samples from the usable rows only
+    few = tables.select(table, split="all", shot=2, seed=0)
+    assert list(few["im_name"][few["cls_name"] == "pen"]) == list(table["im_name"][12:14])
+    with pytest.raises(ValueError, match="'pen' has 2 selectable rows"):
+        tables.select(table, split="all", shot=3)
 
 
 def test_select_rejects_unknown_split():

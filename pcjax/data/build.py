@@ -1,10 +1,17 @@
 """Annotation tables from the raw Pascal3D+, ObjectNet3D and Pix3D downloads (the reference's semantics).
 
-    python -m pcjax.data.build pascal3d|objectnet3d|pix3d RAW_ROOT [--out CSV] [--check-images]
+    python -m pcjax.data.build pascal3d|objectnet3d|pix3d RAW_ROOT [--out CSV] [--strict] [--check-images]
 
 Rows follow the reference's create_annotation scripts: one row per annotated object, degrees as the
 datasets store them, `im_path` relative to RAW_ROOT. Difficult objects and elevation = 90 rows are kept
 here and dropped by `pcjax.data.table.select`, as in the reference.
+
+Like the reference, the builders also keep questionable rows (Pascal3D+ all-zero viewpoints, empty boxes,
+angles outside the usual ranges: `tables.row_flags`) and count them; with strict=True (`--strict`) they drop
+them instead. Objects without a viewpoint are always dropped (the reference stops with an error on them).
+Each builder returns (table, report): the report counts images and rows, and the rows dropped or kept but
+questionable per reason (`new_report`). The command line prints it and writes it as JSON beside the CSV
+(`report_path`). The rules per dataset: docs/row_rules.md.
 
 Boxes: Pascal3D+ and ObjectNet3D store 1-based MATLAB boxes [x1, y1, x2, y2] (x2, y2 inclusive). Like the
 reference, we truncate them to integers and use them unchanged as (left, upper, right, lower) with
@@ -24,6 +31,7 @@ import time
 import numpy as np
 
 from pcjax.data import table as tables
+from pcjax.files import atomic_write_bytes
 
 DATASETS = ("pascal3d", "objectnet3d", "pix3d")
 DEFAULT_CSV_NAMES = {"pascal3d": "Pascal3D.csv", "objectnet3d": "ObjectNet3D.csv", "pix3d": "Pix3D.csv"}
@@ -134,45 +142,85 @@ def _objectnet3d_has_keypoints(obj) -> int:
     return int(anchors is not None and anchors.ndim >= 1 and anchors.shape[0] > 0)
 
 
-def _problem(row: dict):
-    """Why a row cannot enter a table (bad box or angle), or None. Same checks as read_table."""
-    if row["right"] <= row["left"] or row["lower"] <= row["upper"]:
-        return "bad_box"
-    for column, (low, high) in tables.ANGLE_RANGES.items():
-        if not low <= row[column] <= high:
-            return "angle_out_of_range"
-    return None
+# Questionable rows each builder checks for (names of tables.FLAG_REASONS, in that order). Only Pascal3D+'s
+# reference script has an all-zero viewpoint test.
+QUESTIONABLE = {
+    "pascal3d": tables.FLAG_REASONS,
+    "objectnet3d": tuple(reason for reason in tables.FLAG_REASONS if reason != "zero_viewpoint"),
+    "pix3d": tuple(reason for reason in tables.FLAG_REASONS if reason != "zero_viewpoint"),
+}
+# Objects each builder always drops, and images it skips (per reason).
+ALWAYS_DROPPED = {"pascal3d": ("no_viewpoint",), "objectnet3d": ("no_viewpoint",), "pix3d": ()}
+IMAGES_SKIPPED = {"pascal3d": (), "objectnet3d": ("missing_annotation",), "pix3d": ()}
+
+
+def new_report(dataset: str, strict: bool) -> dict:
+    """Zero counts of a build of `dataset`, the JSON-ready dict every builder returns beside its table.
+
+    images: images (Pix3D: entries) read; images_skipped: {reason: images}; rows: rows in the table;
+    dropped: {reason: objects left out}; kept_questionable: {reason: rows kept although questionable}.
+    Each object counts once, under its first reason. The QUESTIONABLE reasons are under kept_questionable
+    by default and under dropped when strict.
+    """
+    questionable = dict.fromkeys(QUESTIONABLE[dataset], 0)
+    return {
+        "dataset": dataset,
+        "strict": strict,
+        "images": 0,
+        "images_skipped": dict.fromkeys(IMAGES_SKIPPED[dataset], 0),
+        "rows": 0,
+        "dropped": {**dict.fromkeys(ALWAYS_DROPPED[dataset], 0), **(questionable if strict else {})},
+        "kept_questionable": {} if strict else questionable,
+    }
+
+
+def _questionable_filter(table, dataset: str, strict: bool):
+    """(table, {reason: rows}): `table` without its QUESTIONABLE rows when strict, else unchanged; counts per reason."""
+    flags = tables.row_flags(table, QUESTIONABLE[dataset])
+    counts = {reason: int(mask.sum()) for reason, mask in flags.items()}
+    if not strict:
+        return table, counts
+    questionable = np.zeros(tables.num_rows(table), dtype=bool)
+    for mask in flags.values():
+        questionable |= mask
+    return tables.rows_take(table, ~questionable), counts
 
 
 class _Collector:
-    """Accumulates rows and counts of what was skipped, calling progress(images_done, images_total, rows)."""
+    """Accumulates rows and the report of a build, calling progress(images_done, images_total, rows).
 
-    def __init__(self, total_images: int, progress):
+    rows: rows collected so far, before strict drops the questionable ones.
+    """
+
+    def __init__(self, dataset: str, strict: bool, total_images: int, progress):
         self.columns = {name: [] for name in tables.COLUMNS}
-        self.counts = {"images": 0, "rows": 0}
+        self.report = new_report(dataset, strict)
         self.total_images = total_images
         self.progress = progress
 
     def add(self, row: dict) -> None:
-        problem = _problem(row)
-        if problem is not None:
-            self.skip(problem)
-            return
         for name in tables.COLUMNS:
             self.columns[name].append(row[name])
-        self.counts["rows"] += 1
 
-    def skip(self, reason: str) -> None:
-        key = f"skipped_{reason}"
-        self.counts[key] = self.counts.get(key, 0) + 1
+    def drop(self, reason: str) -> None:
+        self.report["dropped"][reason] += 1
+
+    def skip_image(self, reason: str) -> None:
+        self.report["images_skipped"][reason] += 1
+        self.image_done()
 
     def image_done(self) -> None:
-        self.counts["images"] += 1
+        self.report["images"] += 1
         if self.progress is not None:
-            self.progress(self.counts["images"], self.total_images, self.counts["rows"])
+            self.progress(self.report["images"], self.total_images, len(self.columns["im_path"]))
 
     def result(self):
-        return tables.from_columns(self.columns), dict(self.counts)
+        """(table, report) with the QUESTIONABLE rows counted, and dropped when strict."""
+        report = self.report
+        table, counts = _questionable_filter(tables.from_columns(self.columns), report["dataset"], report["strict"])
+        report["dropped" if report["strict"] else "kept_questionable"].update(counts)
+        report["rows"] = tables.num_rows(table)
+        return table, report
 
 
 def _object_row(
@@ -181,27 +229,27 @@ def _object_row(
     """Table row of a MATLAB object whose viewpoint struct and (azimuth, elevation, theta) are given."""
     left, upper, right, lower = _reference_box(_field(obj, "bbox"), where)
     azimuth, elevation, theta = angles
-    return {
-        "source": source,
-        "set": subset,
-        "cls_name": cls_name,
-        "im_name": im_name,
-        "object": index,
-        "cad_index": _index_text(_field(obj, "cad_index")),
-        "truncated": _flag(_field(obj, "truncated"), where, "truncated"),
-        "occluded": _flag(_field(obj, "occluded"), where, "occluded"),
-        "difficult": _flag(_field(obj, "difficult"), where, "difficult"),
-        "azimuth": azimuth,
-        "elevation": elevation,
-        "inplane_rotation": theta,
-        "left": left,
-        "upper": upper,
-        "right": right,
-        "lower": lower,
-        "has_keypoints": has_keypoints,
-        "distance": _distance(viewpoint),
-        "im_path": im_path,
-    }
+    return tables.table_row(
+        source=source,
+        set=subset,
+        cls_name=cls_name,
+        im_name=im_name,
+        object=index,
+        cad_index=_index_text(_field(obj, "cad_index")),
+        truncated=_flag(_field(obj, "truncated"), where, "truncated"),
+        occluded=_flag(_field(obj, "occluded"), where, "occluded"),
+        difficult=_flag(_field(obj, "difficult"), where, "difficult"),
+        azimuth=azimuth,
+        elevation=elevation,
+        inplane_rotation=theta,
+        left=left,
+        upper=upper,
+        right=right,
+        lower=lower,
+        has_keypoints=has_keypoints,
+        distance=_distance(viewpoint),
+        im_path=im_path,
+    )
 
 
 def _objects(record, path):
@@ -255,18 +303,19 @@ def _pascal3d_jobs(root, classes):
     return jobs
 
 
-def build_pascal3d(root, *, classes=tables.PASCAL3D_CLASSES, progress=None):
-    """Pascal3D+ table from RAW_ROOT (Images/, Annotations/, PASCAL/VOCdevkit/) -> (table, counts).
+def build_pascal3d(root, *, classes=tables.PASCAL3D_CLASSES, strict=False, progress=None):
+    """Pascal3D+ table from RAW_ROOT (Images/, Annotations/, PASCAL/VOCdevkit/) -> (table, report).
 
     As the reference: train = every ImageNet image of each class (Pascal3D+'s imagenet_val list is not
     applied) plus the PASCAL images outside VOC2012 ImageSets/Main/<cls>_val.txt; val = the PASCAL images
     in that list. Per image, the objects of the folder's class; `object` is the index in record.objects.
-    Fine azimuth/elevation, else the coarse ones; objects whose azimuth, elevation and theta are all 0
-    are skipped (unannotated viewpoint; the reference compares their text to "0"). has_keypoints = 1
-    when the object has named anchors. counts: images, rows, skipped_<reason>.
+    Fine azimuth/elevation, else the coarse ones. Objects whose azimuth, elevation and theta are all 0 are
+    kept, as the reference does (its test compares the text of MATLAB doubles, "0.0", with "0", which
+    never matches), and counted as zero_viewpoint; strict drops them with the other questionable rows.
+    has_keypoints = 1 when the object has named anchors. report: see `new_report`.
     """
     jobs = _pascal3d_jobs(root, classes)
-    collector = _Collector(len(jobs), progress)
+    collector = _Collector("pascal3d", strict, len(jobs), progress)
     for subset, database, cls, image in jobs:
         im_name = image.split(".")[0]
         folder = f"{cls}_{database}"
@@ -281,10 +330,7 @@ def build_pascal3d(root, *, classes=tables.PASCAL3D_CLASSES, progress=None):
             viewpoint = _substruct(_field(obj, "viewpoint"))
             angles = None if viewpoint is None else _viewpoint_angles(viewpoint)
             if angles is None:
-                collector.skip("no_viewpoint")
-                continue
-            if angles == (0.0, 0.0, 0.0):
-                collector.skip("zero_viewpoint")
+                collector.drop("no_viewpoint")
                 continue
             collector.add(
                 _object_row(
@@ -311,24 +357,23 @@ def build_pascal3d(root, *, classes=tables.PASCAL3D_CLASSES, progress=None):
 OBJECTNET3D_SUBSETS = ("train", "val", "test")
 
 
-def build_objectnet3d(root, *, progress=None):
+def build_objectnet3d(root, *, strict=False, progress=None):
     """ObjectNet3D table from RAW_ROOT (Image_sets/{train,val,test}.txt, Annotations/*.mat, Images/*.JPEG).
 
     As the reference: every object of every listed image, source "object3d", set from the list it is in;
-    images without an annotation file are skipped (counted as skipped_missing_annotation); fine viewpoint,
+    images without an annotation file are skipped (images_skipped missing_annotation); fine viewpoint,
     else coarse; azimuth stored as annotated (select() wraps it to [0, 360)); has_keypoints = 1 when the
-    object has a non-empty `anchors` field. Returns (table, counts).
+    object has a non-empty `anchors` field. Returns (table, report), see `new_report`.
     """
     jobs = []
     for subset in OBJECTNET3D_SUBSETS:
         names = _read_list(os.path.join(root, "Image_sets", f"{subset}.txt"))
         jobs.extend((subset, name) for name in names)
-    collector = _Collector(len(jobs), progress)
+    collector = _Collector("objectnet3d", strict, len(jobs), progress)
     for subset, im_name in jobs:
         mat_path = os.path.join(root, "Annotations", f"{im_name}.mat")
         if not os.path.exists(mat_path):
-            collector.skip("missing_annotation")
-            collector.image_done()
+            collector.skip_image("missing_annotation")
             continue
         record = _load_record(mat_path)
         for index, obj in enumerate(_objects(record, mat_path)):
@@ -336,7 +381,7 @@ def build_objectnet3d(root, *, progress=None):
             viewpoint = _substruct(_field(obj, "viewpoint"))
             angles = None if viewpoint is None else _viewpoint_angles(viewpoint)
             if angles is None:
-                collector.skip("no_viewpoint")
+                collector.drop("no_viewpoint")
                 continue
             collector.add(
                 _object_row(
@@ -386,39 +431,37 @@ def _pix3d_row(entry: dict, where: str):
     try:
         azimuth, elevation = pix3d_azimuth_elevation(entry["cam_position"])
         left, upper, right, lower = (float(v) for v in entry["bbox"])
-        return {
-            "source": str(entry["img_source"]),
-            "set": "val",
-            "cls_name": str(entry["category"]),
-            "im_name": str(entry["img"]),
-            "object": 0,
-            "cad_index": str(entry["model"]),
-            "truncated": int(bool(entry["truncated"])),
-            "occluded": int(bool(entry["occluded"]) or bool(entry["slightly_occluded"])),
-            "difficult": 0,
-            "azimuth": azimuth,
-            "elevation": elevation,
-            "inplane_rotation": -math.degrees(float(entry["inplane_rotation"])),
-            "left": left,
-            "upper": upper,
-            "right": right,
-            "lower": lower,
-            "has_keypoints": 1,
-            "distance": 0.0,
-            "im_path": str(entry["img"]),
-        }
+        return tables.table_row(
+            source=str(entry["img_source"]),
+            set="val",
+            cls_name=str(entry["category"]),
+            im_name=str(entry["img"]),
+            cad_index=str(entry["model"]),
+            truncated=int(bool(entry["truncated"])),
+            occluded=int(bool(entry["occluded"]) or bool(entry["slightly_occluded"])),
+            azimuth=azimuth,
+            elevation=elevation,
+            inplane_rotation=-math.degrees(float(entry["inplane_rotation"])),
+            left=left,
+            upper=upper,
+            right=right,
+            lower=lower,
+            distance=0.0,
+            im_path=str(entry["img"]),
+        )
     except KeyError as error:
         raise BuildError(f"{where}: missing key {error}") from None
     except (TypeError, ValueError) as error:
         raise BuildError(f"{where}: bad value: {error}") from None
 
 
-def build_pix3d(root, *, progress=None):
-    """Pix3D table from RAW_ROOT/pix3d.json -> (table, counts). Every entry is a "val" row (test only).
+def build_pix3d(root, *, strict=False, progress=None):
+    """Pix3D table from RAW_ROOT/pix3d.json -> (table, report). Every entry is a "val" row (test only).
 
     As the reference: source = img_source, im_name = im_path = img, cad_index = model, occluded =
     occluded or slightly_occluded, azimuth/elevation from cam_position (`pix3d_azimuth_elevation`),
-    in-plane = -inplane_rotation converted from radians to degrees, has_keypoints 1, distance 0.
+    in-plane = -inplane_rotation converted from radians to degrees, object 0, difficult 0, has_keypoints 1,
+    distance 0. report: see `new_report`.
     """
     path = os.path.join(root, "pix3d.json")
     try:
@@ -428,7 +471,7 @@ def build_pix3d(root, *, progress=None):
         raise BuildError(f"{path}: cannot read Pix3D annotations: {error}") from error
     if not isinstance(entries, list):
         raise BuildError(f"{path}: expected a JSON list of annotations")
-    collector = _Collector(len(entries), progress)
+    collector = _Collector("pix3d", strict, len(entries), progress)
     for index, entry in enumerate(entries):
         if not isinstance(entry, dict):
             raise BuildError(f"{path}: entry {index} is not an object")
@@ -438,6 +481,29 @@ def build_pix3d(root, *, progress=None):
 
 
 BUILDERS = {"pascal3d": build_pascal3d, "objectnet3d": build_objectnet3d, "pix3d": build_pix3d}
+
+
+def report_path(csv_path) -> str:
+    """Path of the build report beside `csv_path`: Pascal3D.csv -> Pascal3D.build.json."""
+    return os.path.splitext(os.fspath(csv_path))[0] + ".build.json"
+
+
+def write_report(path, report: dict) -> None:
+    """Write a build report as indented JSON, atomically (pcjax.files.atomic_write_bytes)."""
+    atomic_write_bytes(path, (json.dumps(report, indent=2) + "\n").encode("utf-8"))
+
+
+def _format_counts(counts: dict) -> str:
+    return ", ".join(f"{reason} {count}" for reason, count in counts.items()) or "none"
+
+
+def format_report(report: dict) -> str:
+    """One line of a build report: images, rows, then the counts per reason."""
+    skipped = f" (skipped: {_format_counts(report['images_skipped'])})" if report["images_skipped"] else ""
+    kept = f"; kept but questionable: {_format_counts(report['kept_questionable'])}" if not report["strict"] else ""
+    return (
+        f"images {report['images']}{skipped}, rows {report['rows']}; dropped: {_format_counts(report['dropped'])}{kept}"
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -473,17 +539,24 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m pcjax.data.build", description=__doc__.split("\n")[0])
     parser.add_argument("dataset", choices=DATASETS)
     parser.add_argument("raw_root", help="folder of the raw download (im_path values are relative to it)")
-    parser.add_argument("--out", help="CSV to write (default RAW_ROOT/<Dataset>.csv)")
+    parser.add_argument("--out", help="CSV to write (default RAW_ROOT/<Dataset>.csv); the report goes beside it")
+    parser.add_argument(
+        "--strict",
+        action="store_true",
+        help="drop questionable rows (all-zero viewpoints, empty boxes, angles out of range) instead of keeping them",
+    )
     parser.add_argument("--check-images", action="store_true", help="also check that images exist and hold the boxes")
     args = parser.parse_args(argv)
     out = args.out or os.path.join(args.raw_root, DEFAULT_CSV_NAMES[args.dataset])
     try:
-        table, counts = BUILDERS[args.dataset](args.raw_root, progress=_progress_printer(args.dataset))
+        build = BUILDERS[args.dataset]
+        table, report = build(args.raw_root, strict=args.strict, progress=_progress_printer(args.dataset))
         tables.write_table(out, table)
+        write_report(report_path(out), report)
     except (BuildError, tables.TableError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
-    print(f"wrote {out}: " + ", ".join(f"{key} {value}" for key, value in counts.items()))
+    print(f"wrote {out}: {format_report(report)}; report {report_path(out)}")
     if args.check_images:
         problems = tables.validate_images(table, args.raw_root, out)
         for message in problems[:20]:

@@ -192,27 +192,23 @@ def build_dataset(
             im_path = f"images/{im_name}.jpg"
             with open(os.path.join(temp_dir, im_path), "wb") as handle:
                 handle.write(_encode_jpeg(image))
-            row = {
-                "source": SOURCE,
-                "set": "val" if _is_val(seed, index, scene["shape"], val_fraction) else "train",
-                "cls_name": scene["shape"],
-                "im_name": im_name,
-                "object": 1,
-                "cad_index": str(scene["variant"] + 1),
-                "truncated": 0,
-                "occluded": 0,
-                "difficult": 0,
-                "azimuth": scene["angles"][0],
-                "elevation": scene["angles"][1],
-                "inplane_rotation": scene["angles"][2],
-                "left": box[0],
-                "upper": box[1],
-                "right": box[2],
-                "lower": box[3],
-                "has_keypoints": 1,
-                "distance": scene["distance"],
-                "im_path": im_path,
-            }
+            row = tables.table_row(
+                source=SOURCE,
+                set="val" if _is_val(seed, index, scene["shape"], val_fraction) else "train",
+                cls_name=scene["shape"],
+                im_name=im_name,
+                object=1,
+                cad_index=str(scene["variant"] + 1),
+                azimuth=scene["angles"][0],
+                elevation=scene["angles"][1],
+                inplane_rotation=scene["angles"][2],
+                left=box[0],
+                upper=box[1],
+                right=box[2],
+                lower=box[3],
+                distance=scene["distance"],
+                im_path=im_path,
+            )
             for column, value in row.items():
                 columns[column].append(value)
             if progress is not None:

@@ -6,15 +6,15 @@ int64, angles (degrees), boxes (pixels) and distances float64. Boxes are (left, 
 right, lower) with right/lower exclusive: the crop is ``image[upper:lower, left:right]``.
 ``im_path`` is relative to the dataset root.
 
-read_table / write_table move tables to and from CSV; select applies the reference's training and
-evaluation filters (plus zero-shot / few-shot helpers); validate_images checks images and boxes.
+read_table / write_table move tables to and from CSV; table_row makes one row; select applies the
+reference's training and evaluation filters (plus zero-shot / few-shot helpers) and drops the rows training
+cannot use; validate_images checks images and boxes. Which rows are kept where: docs/row_rules.md.
 """
 
 import csv
 import io
 import math
 import os
-import uuid
 
 import numpy as np
 
@@ -49,10 +49,27 @@ FLOAT_COLUMNS = ("azimuth", "elevation", "inplane_rotation", "left", "upper", "r
 ANGLE_COLUMNS = ("azimuth", "elevation", "inplane_rotation")
 BOX_COLUMNS = ("left", "upper", "right", "lower")
 
-# Accepted stored ranges in degrees (inclusive). Azimuth may be negative in the reference's
-# ObjectNet3D table (it is wrapped to [0, 360) at selection time, see `wrap_azimuth`).
+# Usual stored ranges in degrees (inclusive). Azimuth may be negative in the reference's ObjectNet3D
+# table (it is wrapped to [0, 360) at selection time, see `wrap_object3d_azimuth`). Tables may hold
+# angles outside them, as the reference's do (see `row_flags`); select drops elevations outside.
 ANGLE_RANGES = {"azimuth": (-360.0, 360.0), "elevation": (-90.0, 90.0), "inplane_rotation": (-180.0, 180.0)}
 _RANGE_TOLERANCE = 1e-6
+
+# Values of the columns that `table_row` fills in when they are not given.
+ROW_DEFAULTS = {"object": 0, "truncated": 0, "occluded": 0, "difficult": 0, "has_keypoints": 1}
+
+# Row problems, in the order a row is counted under (a row with several counts under the first):
+# viewpoint (azimuth, elevation, in-plane) all 0; right <= left or lower <= upper; angles outside ANGLE_RANGES.
+FLAG_REASONS = (
+    "zero_viewpoint",
+    "empty_box",
+    "elevation_out_of_range",
+    "azimuth_out_of_range",
+    "inplane_rotation_out_of_range",
+)
+# The problems that make a row unusable for training and evaluation: nothing to crop, or an elevation
+# outside the 12 elevation bins. select() drops these rows.
+UNUSABLE_REASONS = ("empty_box", "elevation_out_of_range")
 
 # Columns where an empty cell is allowed (read as NaN: the camera distance is unknown for some objects).
 _OPTIONAL_FLOAT_COLUMNS = ("distance",)
@@ -61,6 +78,21 @@ _BOOL_WORDS = {"true": 1, "false": 0}
 
 class TableError(ValueError):
     """Invalid annotation table; the message names the file and the row at fault."""
+
+
+def table_row(**fields) -> dict:
+    """One table row {column: value} in COLUMNS order, ROW_DEFAULTS filling the flag columns not given.
+
+    Values are kept as given (from_columns casts them). Raises TypeError naming unknown or missing columns.
+    """
+    unknown = [name for name in fields if name not in COLUMNS]
+    if unknown:
+        raise TypeError(f"table_row: unknown columns {unknown}")
+    row = {**ROW_DEFAULTS, **fields}
+    missing = [name for name in COLUMNS if name not in row]
+    if missing:
+        raise TypeError(f"table_row: missing columns {missing}")
+    return {name: row[name] for name in COLUMNS}
 
 
 def num_rows(table) -> int:
@@ -150,13 +182,6 @@ def _check_table(table, texts: dict, path, lines: list) -> None:
     for name in FLOAT_COLUMNS:
         if name not in _OPTIONAL_FLOAT_COLUMNS and (row := _first_bad_row(~np.isfinite(table[name]))):
             fail(row, f"column {name!r} is not finite: {texts[name][row - 1]!r}")
-    for name, (low, high) in ANGLE_RANGES.items():
-        values = table[name]
-        if row := _first_bad_row((values < low - _RANGE_TOLERANCE) | (values > high + _RANGE_TOLERANCE)):
-            fail(row, f"{name} = {values[row - 1]} outside [{low}, {high}] degrees")
-    for far, near in (("right", "left"), ("lower", "upper")):
-        if row := _first_bad_row(table[far] <= table[near]):
-            fail(row, f"box {far} ({table[far][row - 1]}) <= {near} ({table[near][row - 1]})")
     for row, im_path in enumerate(texts["im_path"], start=1):
         if problem := _path_problem(im_path):
             fail(row, problem)
@@ -196,8 +221,9 @@ def read_table(path, root=None):
     """Read and validate an annotation CSV -> table.
 
     Checks: every column of COLUMNS present (extra columns, e.g. the reference's pandas index,
-    are ignored); numeric angles, boxes, flags; right > left and lower > upper; angles in
-    ANGLE_RANGES; im_path relative and not escaping the root with "..". When `root` is given,
+    are ignored); finite angles and boxes, integer flags; im_path relative and not escaping the root
+    with "..". Rows the reference's tables hold are accepted even when training cannot use them
+    (empty boxes, angles outside ANGLE_RANGES: see `row_flags`); `select` drops those. When `root` is given,
     it must be an existing folder (image contents are checked separately by `validate_images`,
     which opens the files). Raises TableError naming the file and the row (1-based data row and
     CSV line number).
@@ -252,6 +278,36 @@ def _format_column(name: str, values):
     if name in INT_COLUMNS:
         return [str(int(v)) for v in values]
     return ["" if math.isnan(v) else repr(float(v)) for v in values]
+
+
+# ----------------------------------------------------------------------------------------------
+# Row problems
+
+
+def _outside(values, low: float, high: float):
+    """Mask of values (degrees) outside [low, high], with _RANGE_TOLERANCE."""
+    return (values < low - _RANGE_TOLERANCE) | (values > high + _RANGE_TOLERANCE)
+
+
+def row_flags(table, reasons=FLAG_REASONS) -> dict:
+    """{reason: boolean mask over rows} for `reasons` (names of FLAG_REASONS, in that order).
+
+    A row is marked under the first of `reasons` that applies only, so the counts add up to the rows marked.
+    """
+    unknown = [reason for reason in reasons if reason not in FLAG_REASONS]
+    if unknown:
+        raise ValueError(f"unknown row flags {unknown}; expected names of {FLAG_REASONS}")
+    conditions = {
+        "zero_viewpoint": (angles_of(table) == 0.0).all(axis=1),
+        "empty_box": (table["right"] <= table["left"]) | (table["lower"] <= table["upper"]),
+        **{f"{name}_out_of_range": _outside(table[name], *ANGLE_RANGES[name]) for name in ANGLE_COLUMNS},
+    }
+    taken = np.zeros(num_rows(table), dtype=bool)
+    flags = {}
+    for reason in (reason for reason in FLAG_REASONS if reason in reasons):
+        flags[reason] = conditions[reason] & ~taken
+        taken |= flags[reason]
+    return flags
 
 
 # ----------------------------------------------------------------------------------------------
@@ -318,9 +374,18 @@ def wrap_object3d_azimuth(table):
 
 
 def select(table, *, split="train", classes=None, exclude=None, shot=None, seed=0):
-    """Rows the reference trains or evaluates on, in table order (k-shot: by class, then table order).
+    """Rows the reference trains or evaluates on, in table order; `select_with_counts` without the counts."""
+    return select_with_counts(table, split=split, classes=classes, exclude=exclude, shot=shot, seed=seed)[0]
+
+
+def select_with_counts(table, *, split="train", classes=None, exclude=None, shot=None, seed=0):
+    """(rows, dropped): the rows the reference trains or evaluates on, in table order (k-shot: by class, then
+    table order), and {reason: rows dropped} for UNUSABLE_REASONS.
 
     Always: drop difficult == 1 and elevation == 90, wrap ObjectNet3D azimuths (`wrap_object3d_azimuth`).
+    Beyond the reference, drop the rows it cannot use either (UNUSABLE_REASONS: an empty box, which has nothing
+    to crop, or an elevation outside [-90, 90], outside the elevation bins); `dropped` counts them among the rows
+    the other filters keep, before k-shot sampling, each row once.
     split: "train" -> set == "train"; "val" -> set == "val" and not truncated, not occluded, with
     keypoints (the reference applies these evaluation filters to every dataset); "all" -> no set filter.
     classes / exclude: keep only / drop these cls_name values.
@@ -339,10 +404,14 @@ def select(table, *, split="train", classes=None, exclude=None, shot=None, seed=
         keep &= np.isin(table["cls_name"], list(classes))
     if exclude is not None:
         keep &= ~np.isin(table["cls_name"], list(exclude))
+    unusable = row_flags(table, UNUSABLE_REASONS)
+    dropped = {reason: int((keep & mask).sum()) for reason, mask in unusable.items()}
+    for mask in unusable.values():
+        keep &= ~mask
     indices = np.flatnonzero(keep)
     if shot is not None:
         indices = _sample_per_class(table["cls_name"], indices, shot, seed)
-    return wrap_object3d_azimuth(rows_take(table, indices))
+    return wrap_object3d_azimuth(rows_take(table, indices)), dropped
 
 
 def _sample_per_class(cls_names, indices, shot: int, seed: int):
@@ -353,7 +422,7 @@ def _sample_per_class(cls_names, indices, shot: int, seed: int):
     for name in np.unique(cls_names[indices]):
         rows = indices[cls_names[indices] == name]
         if len(rows) < shot:
-            raise ValueError(f"class {name!r} has {len(rows)} selectable rows, fewer than shot={shot}")
+            raise ValueError(f"class {str(name)!r} has {len(rows)} selectable rows, fewer than shot={shot}")
         chosen.append(np.sort(rng.choice(rows, size=shot, replace=False)))
     return np.concatenate(chosen) if chosen else indices[:0]
 
