@@ -17,7 +17,7 @@ import tempfile
 import jax
 import numpy as np
 
-from pcjax.model import flatten, unflatten
+from pcjax.model import check_tree, flatten, unflatten
 
 ARRAYS = "arrays.safetensors"
 META = "meta.json"
@@ -127,16 +127,8 @@ def read_meta(path) -> dict:
 def _match_template(flat: dict, template, prefix: str, source: str):
     """Rebuild `template`'s tree (keys, shapes, dtypes) from flat `prefix.<dotted>` entries; clear errors."""
     want = {f"{prefix}.{k}": v for k, v in flatten(template).items()}
-    have = {k for k in flat if k == prefix or k.startswith(prefix + ".")}
-    missing, extra = sorted(set(want) - have), sorted(have - set(want))
-    if missing or extra:
-        raise ValueError(f"{source}: entries do not match the model: missing {missing[:5]}, unexpected {extra[:5]}")
-    for key, ref in want.items():
-        if flat[key].shape != np.shape(ref) or flat[key].dtype != np.asarray(ref).dtype:
-            raise ValueError(
-                f"{source}: {key} is {flat[key].dtype}{list(flat[key].shape)}, "
-                f"expected {np.asarray(ref).dtype}{list(np.shape(ref))}"
-            )
+    have = {k: v for k, v in flat.items() if k == prefix or k.startswith(prefix + ".")}
+    check_tree(have, want, source)
     dotted = lambda path: ".".join([prefix, *(str(k.key) for k in path)])
     return jax.tree_util.tree_map_with_path(lambda path, _: flat[dotted(path)], template)
 

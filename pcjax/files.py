@@ -41,3 +41,10 @@ def save_figure_png(fig, path) -> None:
     fig.savefig(buffer, format="png", dpi=100)
     plt.close(fig)
     atomic_write_bytes(path, buffer.getvalue())
+
+
+def atomic_write_json(path, obj) -> None:
+    """Write obj as indented JSON (UTF-8), atomically."""
+    import json
+
+    atomic_write_bytes(path, json.dumps(obj, indent=1).encode())

@@ -53,10 +53,11 @@ def _scores(errors, thresholds):
     return scores
 
 
-def summarize(errors_deg, class_names, thresholds=(30.0,)):
+def summarize(errors_deg, class_names, thresholds=(30.0,), order=()):
     """(N,) errors in degrees and (N,) class names -> summary dict.
 
-    {"classes": {name: {"n", "acc30", "mederr"}} (sorted by name), "mean": {"acc30", "mederr"} (unweighted over
+    {"classes": {name: {"n", "acc30", "mederr"}} (the classes of `order` first, in that order, e.g. the paper's;
+    then the others sorted by name), "mean": {"acc30", "mederr"} (unweighted over
     classes), "global": {"n", "acc30", "mederr"} (over all instances)}; one "accθ" key per threshold.
     """
     errors = _errors_array(errors_deg)
@@ -64,7 +65,8 @@ def summarize(errors_deg, class_names, thresholds=(30.0,)):
     if names.shape != errors.shape:
         raise ValueError(f"metrics: class_names shape {names.shape} does not match errors_deg shape {errors.shape}")
     classes = {}
-    for name in sorted(set(names.tolist())):
+    present = set(names.tolist())
+    for name in [c for c in order if c in present] + sorted(present - set(order)):
         members = errors[names == name]
         classes[name] = {"n": int(members.size), **_scores(members, thresholds)}
     metric_keys = [*(_acc_key(theta) for theta in thresholds), "mederr"]

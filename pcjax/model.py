@@ -17,18 +17,43 @@ from pcjax.pose import decode_bins
 
 FORMAT = "pcjax-weights-v1"
 
+# Encoder architectures: name -> module with init(key, arch), apply(params, state, x, *, train, axis_name),
+# feature_dim(arch) and arch_of(params) (None for a tree of another family). A new backbone is one entry here.
+BACKBONES = {arch: resnet for arch in resnet.ARCHS}
+
+
+def backbone(arch: str):
+    """The module implementing encoder `arch`; ValueError naming the known ones."""
+    if arch not in BACKBONES:
+        raise ValueError(f"unknown architecture {arch!r}; expected one of {', '.join(BACKBONES)}")
+    return BACKBONES[arch]
+
+
+def encoder_arch(encoder_params) -> str:
+    """Name of the architecture an encoder params tree holds; ValueError when no backbone recognises it."""
+    for module in dict.fromkeys(BACKBONES.values()):
+        try:
+            arch = module.arch_of(encoder_params)
+        except (KeyError, TypeError):
+            continue
+        if arch is not None:
+            return arch
+    raise ValueError("encoder weights of no known architecture")
+
 
 def init(key, arch: str = "resnet50"):
     """Random encoder (reference init) + head sized to the encoder's feature width. Returns (params, state)."""
+    module = backbone(arch)
     ekey, hkey = jax.random.split(key)
-    enc_params, enc_state = resnet.init(ekey, arch)
-    head_params, head_state = head.init(hkey, resnet.feature_dim(arch))
+    enc_params, enc_state = module.init(ekey, arch)
+    head_params, head_state = head.init(hkey, module.feature_dim(arch))
     return {"encoder": enc_params, "head": head_params}, {"encoder": enc_state, "head": head_state}
 
 
 def features(params, state, images, *, train: bool = False, axis_name=None):
     """images (N, H, W, 3) -> (encoder features (N, D), new_state with the encoder entry updated)."""
-    feats, enc_state = resnet.apply(params["encoder"], state["encoder"], images, train=train, axis_name=axis_name)
+    module = BACKBONES[encoder_arch(params["encoder"])]
+    feats, enc_state = module.apply(params["encoder"], state["encoder"], images, train=train, axis_name=axis_name)
     return feats, {**state, "encoder": enc_state}
 
 
@@ -75,12 +100,41 @@ def unflatten(flat: dict) -> dict:
     return tree
 
 
+def tree_mismatch(have: dict, want: dict, exact_dtype: bool = True) -> str | None:
+    """First difference between two flat {dotted key: array} dicts (key set, shape, dtype), as text; or None.
+
+    exact_dtype False compares only the kind of dtype (float / int), e.g. torch's int64 counters against int32.
+    """
+    missing, unexpected = sorted(set(want) - set(have)), sorted(set(have) - set(want))
+    if missing or unexpected:
+        return f"missing {missing[:5]}, unexpected {unexpected[:5]}"
+    for key, ref in want.items():
+        value = have[key]
+        have_dtype, want_dtype = np.dtype(value.dtype), np.dtype(ref.dtype)
+        same = have_dtype == want_dtype if exact_dtype else have_dtype.kind == want_dtype.kind
+        if np.shape(value) != np.shape(ref) or not same:
+            return f"{key} is {have_dtype}{list(np.shape(value))}, expected {want_dtype}{list(np.shape(ref))}"
+    return None
+
+
+def check_tree(have: dict, want: dict, source: str, exact_dtype: bool = True) -> None:
+    """Raise ValueError naming `source` and the first bad entry unless the flat dicts match (see tree_mismatch)."""
+    problem = tree_mismatch(have, want, exact_dtype)
+    if problem is not None:
+        raise ValueError(f"{source}: entries do not match the model: {problem}")
+
+
+def template(arch: str):
+    """(params, state) of `arch` as shape/dtype structs, without computing anything."""
+    return jax.eval_shape(lambda: init(jax.random.key(0), arch))
+
+
 def save(path, params, state, metadata: dict | None = None) -> None:
     """Write params and state to a safetensors weights file atomically. metadata: extra str -> str entries."""
     from safetensors.numpy import save
 
     tensors = {k: np.asarray(v) for k, v in flatten({"params": params, "state": state}).items()}
-    meta = {"format": FORMAT, "arch": resnet.arch_of(params["encoder"]) if "encoder" in params else ""}
+    meta = {"format": FORMAT, "arch": encoder_arch(params["encoder"]) if "encoder" in params else ""}
     meta.update({k: v if isinstance(v, str) else json.dumps(v) for k, v in (metadata or {}).items()})
     atomic_write_bytes(path, save(tensors, metadata=meta))
 
@@ -94,15 +148,40 @@ def read_metadata(path) -> dict:
 
 
 def load(path):
-    """Read a weights file written by save (or by `python -m convert`). Returns (params, state) of jnp arrays."""
+    """Read a weights file written by save (or by `python -m convert`). Returns (params, state) of jnp arrays.
+
+    Checked before anything runs: top-level keys, finite floats, dtypes, the stored architecture against the
+    encoder's, and every part present (encoder, head) key by key and shape by shape against that architecture.
+    """
     from safetensors.numpy import load_file
 
     try:
         flat = load_file(str(path))
     except Exception as err:  # safetensors raises several types for bad headers
         raise ValueError(f"{path}: not a readable safetensors weights file ({err})") from err
-    tree = unflatten({k: jnp.asarray(v) for k, v in flat.items()})
+    for key, value in flat.items():
+        if np.issubdtype(value.dtype, np.floating) and not np.isfinite(value).all():
+            raise ValueError(f"{path}: {key} holds non-finite values (NaN or infinity)")
+    tree = unflatten(flat)
     unknown = sorted(set(tree) - {"params", "state"})
     if unknown or "params" not in tree:
         raise ValueError(f"{path}: expected top-level keys 'params' and 'state', found {sorted(tree)}")
-    return tree["params"], tree.get("state", {})
+    params, state = tree["params"], tree.get("state", {})
+    if "encoder" in params:
+        _check_against_arch(path, params, state, read_metadata(path).get("arch"))
+    return jax.tree.map(jnp.asarray, params), jax.tree.map(jnp.asarray, state)
+
+
+def _check_against_arch(path, params, state, stored_arch) -> None:
+    try:
+        arch = encoder_arch(params["encoder"])
+    except ValueError:
+        raise ValueError(f"{path}: the encoder weights are of no known architecture ({', '.join(BACKBONES)})") from None
+    if stored_arch and stored_arch != arch:
+        raise ValueError(f"{path}: metadata says arch {stored_arch!r} but the encoder weights are {arch}")
+    want_params, want_state = template(arch)
+    for part in params:
+        if part not in want_params:
+            raise ValueError(f"{path}: unexpected part params.{part} (expected encoder and/or head)")
+        for name, have, want in (("params", params, want_params), ("state", state, want_state)):
+            check_tree(flatten({name: have.get(part, {})}), flatten({name: want[part]}), str(path), exact_dtype=False)

@@ -89,3 +89,11 @@ def rotate_angles(angles_deg, phi_deg):
     angles = xp.asarray(angles_deg)
     inplane = _wrap(xp, angles[..., 2] + phi_deg, -180.0)
     return xp.stack([angles[..., 0], angles[..., 1], inplane], -1)
+
+
+POSE_VIEWS = ("original", "flipped", "rotated")  # the pose-variant training views, in the reference's order
+
+
+def pose_views(*, flip: bool, rotate: bool) -> tuple:
+    """The training views the angle loss sees, in the order of POSE_VIEWS: original, flipped?, rotated?."""
+    return tuple(v for v in POSE_VIEWS if v == "original" or (v == "flipped" and flip) or (v == "rotated" and rotate))

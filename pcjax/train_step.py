@@ -22,7 +22,7 @@ import optax
 from pcjax import model
 from pcjax.geometry import euler_to_matrix, rotation_error_deg
 from pcjax.losses import angle_loss, pose_nce
-from pcjax.pose import decode_bins
+from pcjax.pose import decode_bins, pose_views
 
 AXIS = "batch"
 PRECISIONS = {"f32": jnp.float32, "bf16": jnp.bfloat16}
@@ -101,13 +101,18 @@ def _subtree_labels(params):
     return {name: jax.tree.map(lambda _, n=name: n, subtree) for name, subtree in params.items()}
 
 
+NEVER = 2**31 - 1  # decay step of a run without decay (int32 in the optimiser state)
+
+
 def decay_step_of(lr_step_epoch: int, steps_per_epoch: int) -> int:
     """First update with lr/10 for the reference's rule `(epoch + 1) % lr_step == 0` (0-based epochs).
 
     The reference divides the rate at the start of 0-based epoch lr_step - 1 and keeps it there, i.e. epochs
-    lr_step .. end counting from 1 (default 12 of 15: the last four epochs).
+    lr_step .. end counting from 1 (default 12 of 15: the last four epochs). lr_step_epoch 0: never.
     """
-    return max(lr_step_epoch - 1, 0) * steps_per_epoch
+    if lr_step_epoch == 0:
+        return NEVER
+    return (lr_step_epoch - 1) * steps_per_epoch
 
 
 # ------------------------------------------------------------------------------------------------ the loss
@@ -264,10 +269,10 @@ def device_batch(batch: dict, num_devices: int, *, flip: bool = True, rotate: bo
     """Loader batch -> step batch with a leading device axis.
 
     batch: "original", "flipped", "rotated", "positive" (b, S, S, 3) and "angles_original/flipped/rotated" (b, 3).
-    Views are [original] + [flipped if flip] + [rotated if rotate], as the reference concatenates them.
+    Views in the order of pcjax.pose.pose_views, as the reference concatenates them.
     Returns "views" (D, V, b/D, S, S, 3), "angles" (D, V, b/D, 3), "positive" (D, b/D, S, S, 3).
     """
-    names = ["original"] + (["flipped"] if flip else []) + (["rotated"] if rotate else [])
+    names = pose_views(flip=flip, rotate=rotate)
     b = batch["original"].shape[0]
     if b % num_devices:
         raise ValueError(f"batch of {b} samples does not split evenly over {num_devices} devices")

@@ -6,8 +6,8 @@ cache: they all run the same step program, compiled once.
 
 import json
 import os
+import runpy
 import signal
-import sys
 import time
 from pathlib import Path
 
@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 from cli_runs import REPO, launch, records, subprocess_env
 
-sys.path.insert(0, str(REPO))
+from pcjax import checkpoint, evaluation, model, training
+from pcjax.data import synthetic
+from pcjax.runlog import RunLog
 
-import evaluate  # noqa: E402
-import train  # noqa: E402
-from pcjax import checkpoint, model  # noqa: E402
-from pcjax.data import synthetic  # noqa: E402
+train = runpy.run_path(str(REPO / "train.py"), run_name="train_cli")  # the command line's functions, not run
+evaluate = runpy.run_path(str(REPO / "evaluate.py"), run_name="evaluate_cli")
 
 TOTAL_STEPS = 9
 # The demo's settings (synthetic set, ResNet-18, lr 1e-3) shrunk to 32 px, batch 4 and 9 steps over 2 epochs of
@@ -142,7 +142,7 @@ def test_demo_path_reports_seen_and_unseen_classes_and_evaluate_reads_its_weight
 
     eval_out = tmp_path / "eval"
     args = ["--weights", str(out / "weights.safetensors"), "--dataset", "synthetic", "--data-root", dataset]
-    assert evaluate.main([*args, "--out", str(eval_out), "--workers", "1"]) == 0
+    assert evaluate["main"]([*args, "--out", str(eval_out), "--workers", "1"]) == 0
     evaluated = json.loads((eval_out / "eval.json").read_text())
     assert evaluated["image_size"] == 32  # read from the weights file's metadata
     # evaluate.py on the validation rows gives train.py's final figures
@@ -161,49 +161,49 @@ def test_chance_level_is_the_volume_of_a_30_degree_ball_in_so3():
     q = rng.normal(size=(200_000, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     angles = np.degrees(2 * np.arccos(np.clip(np.abs(q[:, 0]), 0, 1)))
-    assert evaluate.uniform_chance_acc(30.0) == pytest.approx(np.mean(angles <= 30.0), abs=1e-3)
-    assert evaluate.uniform_chance_acc(180.0) == pytest.approx(1.0)
-    assert evaluate.uniform_chance_median_deg() == pytest.approx(np.median(angles), abs=0.5)
+    assert evaluation.uniform_chance_acc(30.0) == pytest.approx(np.mean(angles <= 30.0), abs=1e-3)
+    assert evaluation.uniform_chance_acc(180.0) == pytest.approx(1.0)
+    assert evaluation.uniform_chance_median_deg() == pytest.approx(np.median(angles), abs=0.5)
 
 
 def test_missing_synthetic_set_is_built(tmp_path):
     root = tmp_path / "built"
-    log = train.RunLog(str(tmp_path / "run"), enabled=False)
-    train.ensure_synthetic(str(root / "annotations.csv"), str(root), 12, log)
+    log = RunLog(str(tmp_path / "run"), enabled=False)
+    training.ensure_synthetic(str(root / "annotations.csv"), str(root), 12, log)
     assert (root / "annotations.csv").exists() and len(os.listdir(root / "images")) == 12
 
 
 def test_bad_arguments_are_clear_errors(dataset, tmp_path, capsys):
     out = str(tmp_path / "bad")
-    assert train.main(["--dataset", "nowhere.csv", "--out", out]) == 1
+    assert train["main"](["--dataset", "nowhere.csv", "--out", out]) == 1
     assert "neither a dataset name" in capsys.readouterr().err
-    assert train.main(["--dataset", "synthetic", "--data-root", dataset, "--bs", "1000", "--out", out]) == 1
+    assert train["main"](["--dataset", "synthetic", "--data-root", dataset, "--bs", "1000", "--out", out]) == 1
     assert "fewer than one batch of 1000" in capsys.readouterr().err
     pix3d_root = tmp_path / "pix3d"
     pix3d_root.mkdir()
     (pix3d_root / "Pix3D.csv").write_text((Path(dataset) / "annotations.csv").read_text())
-    assert train.main(["--dataset", "pix3d", "--data-root", str(pix3d_root), "--out", out]) == 1
+    assert train["main"](["--dataset", "pix3d", "--data-root", str(pix3d_root), "--out", out]) == 1
     assert "Pix3D is test-only" in capsys.readouterr().err
 
 
 def test_init_weights_replace_the_parts_they_hold(tmp_path):
     # an encoder-only weights file (as `python -m convert` writes from MoCo): encoder from the file, head random
-    log = train.RunLog(str(tmp_path / "run"), enabled=False)
-    random = train.parse_args(["--dataset", "synthetic", "--arch", "resnet18"])
-    params, state = train.initial_model(random, jax.random.key(3), log)
+    log = RunLog(str(tmp_path / "run"), enabled=False)
+    random, _ = train["parse_args"](["--dataset", "synthetic", "--arch", "resnet18"])
+    params, state = training.initial_model(random, jax.random.key(3), log)
     encoder_only = tmp_path / "encoder.safetensors"
     model.save(encoder_only, {"encoder": params["encoder"]}, {"encoder": state["encoder"]})
-    args = train.parse_args(["--dataset", "synthetic", "--arch", "resnet18", "--init", str(encoder_only)])
-    got_params, got_state = train.initial_model(args, jax.random.key(4), log)
+    config, _ = train["parse_args"](["--dataset", "synthetic", "--arch", "resnet18", "--init", str(encoder_only)])
+    got_params, got_state = training.initial_model(config, jax.random.key(4), log)
     for got, want in ((got_params["encoder"], params["encoder"]), (got_state["encoder"], state["encoder"])):
         for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert got_params["head"].keys() == params["head"].keys()
     assert not np.array_equal(got_params["head"]["fc_cls_azi"]["weight"], params["head"]["fc_cls_azi"]["weight"])
 
-    wrong_arch = train.parse_args(["--dataset", "synthetic", "--arch", "resnet50", "--init", str(encoder_only)])
+    wrong_arch, _ = train["parse_args"](["--dataset", "synthetic", "--arch", "resnet50", "--init", str(encoder_only)])
     with pytest.raises(ValueError, match="holds a resnet18 encoder but --arch is resnet50"):
-        train.initial_model(wrong_arch, jax.random.key(4), log)
+        training.initial_model(wrong_arch, jax.random.key(4), log)
 
 
 def test_paper_figures_sit_beside_ours():
@@ -216,7 +216,7 @@ def test_paper_figures_sit_beside_ours():
             },
         }
     }
-    rows = evaluate.paper_rows(paper, "pascal3d")
+    rows = evaluation.paper_rows(paper, "pascal3d")
     assert list(rows) == ["PoseContrast"]  # only the paper's own rows
     assert rows["PoseContrast"]["bus"] == {"acc30": 0.97, "mederr": 2.8}
     assert rows["PoseContrast"]["mean"] == {"acc30": 0.91, "mederr": 6.4}
@@ -225,8 +225,8 @@ def test_paper_figures_sit_beside_ours():
         "mean": {"acc30": 0.75, "mederr": 17.5},
         "global": {"n": 5, "acc30": 0.7, "mederr": 20.0},
     }
-    lines = evaluate.side_by_side(ours, rows).splitlines()
+    lines = evaluation.side_by_side(ours, rows).splitlines()
     bus = next(line for line in lines if line.startswith("bus"))
     assert bus.split() == ["bus", "1.000", "4.0", "|", "0.97", "2.8"]
     assert next(line for line in lines if line.startswith("global")).split()[-2:] == ["-", "-"]
-    assert evaluate.paper_rows(paper, "synthetic") == {}
+    assert evaluation.paper_rows(paper, None) == {}

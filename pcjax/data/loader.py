@@ -16,6 +16,7 @@ import numpy as np
 
 from pcjax.data import augment
 from pcjax.data import table as tables
+from pcjax.pose import pose_views
 
 _PERMUTATION_STREAM = 1
 _SAMPLE_STREAM = 2
@@ -189,8 +190,9 @@ def train_batches(
     angles = tables.angles_of(table)
     order = epoch_permutation(num_rows, seed, epoch)
     local = batch_size // process_count
-    views = ["original", "positive"] + (["flipped"] if flip else []) + (["rotated"] if rot_deg else [])
-    labels = ["angles_original"] + (["angles_flipped"] if flip else []) + (["angles_rotated"] if rot_deg else [])
+    posed = pose_views(flip=flip, rotate=bool(rot_deg))
+    views = [*posed, "positive"]
+    labels = [f"angles_{name}" for name in posed]
 
     def allocate(n):
         arrays = {name: np.empty((n, image_size, image_size, 3), np.float32) for name in views}

@@ -1,0 +1,134 @@
+"""The dataset registry: everything pcjax knows about a dataset, in one entry.
+
+A `Dataset` names its table file under the data root, its classes in the paper's order, the key of its section of
+the paper's figures, which rows it trains on and which it evaluates (in named groups), and how its table is built.
+Adding a dataset is one entry of `DATASETS`. Any other annotation table (a CSV path) is the generic "table" kind.
+"""
+
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from pcjax.data import table as tables
+
+
+def _default_train_rows(table, *, shot=None, seed=0):
+    return tables.select(table, split="train", shot=shot, seed=seed)
+
+
+def _default_eval_groups(table) -> dict:
+    return {"val": tables.select(table, split="val")}
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """One dataset.
+
+    table_file: the annotation table under --data-root (as `python -m pcjax.data.build` writes it).
+    classes: callable(table) -> class names in the paper's order (classes absent from it follow, sorted).
+    paper_key: section of pcjax/paper_tables.json, or None.
+    train_rows: callable(table, shot=, seed=) -> training rows, or None when the dataset is test-only.
+    eval_groups: callable(table) -> {group name: rows} evaluated and reported separately.
+    builder: "module:function" building the table from the raw download, or None.
+    """
+
+    name: str
+    table_file: str
+    classes: Callable = lambda table: ()
+    paper_key: str | None = None
+    train_rows: Callable | None = _default_train_rows
+    eval_groups: Callable = _default_eval_groups
+    builder: str | None = None
+    test_only_reason: str = ""
+
+
+def _objectnet3d_train(table, *, shot=None, seed=0):
+    return tables.zero_shot_train(table) if shot is None else tables.few_shot_train(table, shot, seed)
+
+
+def _synthetic_train(table, *, shot=None, seed=0):
+    from pcjax.data import synthetic
+
+    return tables.select(table, split="train", exclude=synthetic.UNSEEN_CLASSES, shot=shot, seed=seed)
+
+
+def _synthetic_groups(table) -> dict:
+    from pcjax.data import synthetic
+
+    rows = tables.select(table, split="val")
+    unseen = np.isin(rows["cls_name"], synthetic.UNSEEN_CLASSES)
+    return {"seen": tables.rows_take(rows, np.flatnonzero(~unseen)), "unseen": tables.rows_take(rows, unseen)}
+
+
+DATASETS = {
+    d.name: d
+    for d in (
+        Dataset(
+            "pascal3d",
+            "Pascal3D.csv",
+            classes=lambda table: tables.PASCAL3D_CLASSES,
+            paper_key="pascal3d",
+            builder="pcjax.data.build:build_pascal3d",
+        ),
+        Dataset(
+            "objectnet3d",
+            "ObjectNet3D.csv",
+            classes=lambda table: tables.evaluation_classes("objectnet3d", table),
+            paper_key="objectnet3d_novel",
+            train_rows=_objectnet3d_train,
+            eval_groups=lambda table: {"novel": tables.zero_shot_eval(table)},
+            builder="pcjax.data.build:build_objectnet3d",
+        ),
+        Dataset(
+            "pix3d",
+            "Pix3D.csv",
+            classes=lambda table: tables.PIX3D_CLASSES,
+            paper_key="pix3d",
+            train_rows=None,
+            builder="pcjax.data.build:build_pix3d",
+            test_only_reason="Pix3D is test-only in the paper: train on Pascal3D+, then run evaluate.py on Pix3D",
+        ),
+        Dataset("synthetic", "annotations.csv", train_rows=_synthetic_train, eval_groups=_synthetic_groups),
+    )
+}
+TABLE = Dataset("table", "")  # any annotation table given by its path
+
+
+def resolve(dataset: str, data_root: str | None):
+    """--dataset NAME|TABLE and --data-root -> (Dataset, table path, image root).
+
+    A registered name reads DATA_ROOT/<table_file>; anything else must be a table file, its images relative to
+    --data-root (default: the table's folder).
+    """
+    entry = DATASETS.get(dataset.lower())
+    if entry is not None:
+        if data_root is None:
+            raise ValueError(f"--dataset {dataset} needs --data-root (the dataset's folder)")
+        return entry, os.path.join(data_root, entry.table_file), data_root
+    if not os.path.isfile(dataset):
+        raise ValueError(
+            f"--dataset {dataset!r} is neither a dataset name ({', '.join(DATASETS)}) nor an existing table file"
+        )
+    return TABLE, dataset, data_root if data_root is not None else os.path.dirname(os.path.abspath(dataset))
+
+
+def training_rows(entry: Dataset, table, *, shot=None, seed=0):
+    """The rows `entry` trains on; ValueError for a test-only dataset."""
+    if entry.train_rows is None:
+        raise ValueError(entry.test_only_reason or f"{entry.name} is test-only")
+    return entry.train_rows(table, shot=shot, seed=seed)
+
+
+def evaluation_rows(entry: Dataset, table):
+    """All the rows `entry` evaluates (its groups concatenated, in group order)."""
+    groups = list(entry.eval_groups(table).values())
+    return {name: np.concatenate([g[name] for g in groups]) for name in tables.COLUMNS}
+
+
+def class_order(entry: Dataset, table) -> tuple:
+    """Class names of `table` in the paper's order, then the others sorted."""
+    known = tuple(entry.classes(table))
+    present = set(np.unique(table["cls_name"]).tolist())
+    return tuple(c for c in known if c in present) + tuple(sorted(present - set(known)))

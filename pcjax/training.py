@@ -1,0 +1,423 @@
+"""The training run: setup, epochs, validation, checkpoints, the final report. `train.py` is a thin command line over
+`train(config, log)`.
+
+A run is a `TrainConfig` (pcjax.config) and a `RunLog`. Writes under the run folder: train.log, metrics.jsonl (one
+JSON object per step and per epoch), checkpoints/step-…/ (every epoch and every `save_every` steps; the newest two
+are kept), weights.safetensors, curves.png and the final evaluation (eval.json, eval.png).
+"""
+
+import math
+import os
+import time
+from dataclasses import dataclass, field
+
+from pcjax import datasets, evaluation, report
+from pcjax.config import TrainConfig
+from pcjax.files import atomic_write_json
+from pcjax.runlog import Progress, RunLog, format_duration
+
+SYNTHETIC_SEED = 0
+SYNTHETIC_SIZE = 128
+
+
+class NonFiniteLoss(RuntimeError):
+    """The loss or the gradient of a step was NaN or infinite."""
+
+
+# -------------------------------------------------------------------------------------------------- setup
+
+
+def ensure_synthetic(table_path: str, root: str, images: int, log: RunLog) -> None:
+    """Render the synthetic dataset into `root` when its table is absent (every process may try; one wins)."""
+    if os.path.isfile(table_path):
+        return
+    from pcjax.data import synthetic
+
+    log.info(f"building the synthetic dataset: {images} images into {root} (seed {SYNTHETIC_SEED})")
+    start = time.perf_counter()
+    try:
+        progress = Progress(images, label="rendering", enabled=log.enabled)
+        synthetic.build_dataset(root, images=images, seed=SYNTHETIC_SEED, size=SYNTHETIC_SIZE, progress=progress)
+    except FileExistsError:
+        if not os.path.isfile(table_path):
+            raise
+    log.info(f"  done in {time.perf_counter() - start:.0f} s")
+
+
+def initial_model(config: TrainConfig, key, log: RunLog):
+    """Random (params, state) for config.arch, with the parts of the config.init weights file put in (checked)."""
+    import jax
+    import jax.numpy as jnp
+
+    from pcjax import model
+
+    loaded_params, loaded_state = model.load(config.init) if config.init else ({}, {})
+    if "encoder" in loaded_params:
+        arch = model.encoder_arch(loaded_params["encoder"])
+        if arch != config.arch:
+            raise ValueError(f"--init {config.init} holds a {arch} encoder but --arch is {config.arch}")
+    # one compiled init instead of a few hundred eagerly dispatched ops (seconds on CPU)
+    params, state = jax.jit(model.init, static_argnums=1)(key, config.arch)
+    if not config.init:
+        return params, state
+    for name in loaded_params:
+        for have, want, what in ((loaded_params, params, "params"), (loaded_state, state, "state")):
+            if name not in want:
+                raise ValueError(f"--init {config.init}: unexpected part {name!r} (expected encoder and/or head)")
+            source = f"--init {config.init} ({what}.{name})"
+            model.check_tree(model.flatten(have.get(name, {})), model.flatten(want[name]), source, exact_dtype=False)
+        params[name] = jax.tree.map(jnp.asarray, loaded_params[name])
+        state[name] = jax.tree.map(jnp.asarray, loaded_state.get(name, {}))
+    log.info(f"initialised {', '.join(sorted(loaded_params))} from {config.init}; the rest at random")
+    return params, state
+
+
+@dataclass
+class Run:
+    """Everything a training run holds between steps. Fixed at setup, except the fields after `replicated`."""
+
+    config: TrainConfig
+    log: RunLog
+    dataset: datasets.Dataset
+    table_path: str
+    root: str
+    train_rows: dict
+    val_groups: dict  # {group name: rows}, reported separately at the end
+    val_rows: dict  # all validation rows, for the per-epoch figure
+    class_order: tuple  # per-class tables in this order (the paper's)
+    per_epoch: int
+    total_steps: int
+    decay_step: int
+    devices: list
+    process_index: int
+    process_count: int
+    p_step: object
+    rng_data: list
+    replicated: tuple
+    step: int = 0
+    last_saved: str | None = None
+    rate: float = math.nan
+    start_time: float = field(default_factory=time.perf_counter)
+    progress: Progress | None = None
+
+    @property
+    def out(self) -> str:
+        return self.config.run_folder
+
+    @property
+    def is_main(self) -> bool:
+        return self.process_index == 0
+
+    def host_model(self):
+        """(params, state) of the first local device, as numpy."""
+        from pcjax import train_step as ts
+
+        return ts.unreplicate(self.replicated[:2])
+
+
+def _read_rows(config: TrainConfig, log: RunLog):
+    from pcjax.data import table as tables
+
+    entry, table_path, root = datasets.resolve(config.dataset, config.data_root)
+    if entry.name == "synthetic":
+        ensure_synthetic(table_path, root, config.synthetic_images, log)
+    table = tables.read_table(table_path, root=root)
+    train_rows = datasets.training_rows(entry, table, shot=config.shot, seed=config.seed)
+    groups, val_rows = entry.eval_groups(table), datasets.evaluation_rows(entry, table)
+    return entry, table_path, root, train_rows, groups, val_rows, datasets.class_order(entry, table)
+
+
+def setup(config: TrainConfig, log: RunLog, resume: bool = False) -> Run:
+    """Read the data, build the model and the compiled step, or (resume) continue the newest checkpoint of the
+    run folder. Returns the Run at its starting step."""
+    import jax
+
+    from pcjax import checkpoint
+    from pcjax import train_step as ts
+    from pcjax.data import loader
+    from pcjax.data import table as tables
+
+    process_index, process_count = jax.process_index(), jax.process_count()
+    devices = jax.local_devices()
+    if config.bs % process_count or (config.bs // process_count) % len(devices):
+        raise ValueError(
+            f"--bs {config.bs} must split evenly over {process_count} processes x {len(devices)} local devices"
+        )
+    entry, table_path, root, train_rows, val_groups, val_rows, order = _read_rows(config, log)
+    per_epoch = loader.steps_per_epoch(tables.num_rows(train_rows), config.bs)
+    if per_epoch == 0:
+        raise ValueError(
+            f"{table_path}: {tables.num_rows(train_rows)} training rows, fewer than one batch of {config.bs}"
+        )
+    total_steps = config.epochs * per_epoch if config.steps is None else min(config.steps, config.epochs * per_epoch)
+    decay_step = ts.decay_step_of(config.lr_step, per_epoch)
+
+    key = jax.random.key(config.seed)
+    params, state = initial_model(config, key, log)
+    optimizer, p_step = ts.recipe_step(
+        lr=config.lr, lr_feat=config.lr_feat, decay_step=decay_step, config=config.step_config()
+    )
+    opt_state = optimizer.init(params)
+
+    step, last_saved = 0, checkpoint.latest(config.run_folder) if resume else None
+    if resume and last_saved is None:
+        log.info(f"--resume: no checkpoint under {checkpoint.checkpoint_dir(config.run_folder)} yet, starting afresh")
+    elif resume:
+        params, state, opt_state, meta = checkpoint.load(last_saved, opt_state, like=(params, state))
+        check_resumable(meta, config, per_epoch, last_saved)
+        step = int(meta["step"])
+        log.truncate_after(step)
+        log.info(f"resumed {last_saved}: step {step} (epoch {step // per_epoch + 1}, batch {step % per_epoch})")
+
+    log.info(
+        f"{entry.name} {table_path}: {tables.num_rows(train_rows)} training rows, "
+        + ", ".join(f"{tables.num_rows(rows)} {name}" for name, rows in val_groups.items())
+        + " validation rows"
+    )
+    log.info(
+        f"{config.arch} at {config.image_size} px, batch {config.bs} over {process_count} process(es) x "
+        f"{len(devices)} {devices[0].platform} device(s), {per_epoch} steps/epoch, {total_steps} steps, lr "
+        f"{config.lr} / encoder {config.lr_feat} (÷10 from step {decay_step if decay_step != ts.NEVER else 'never'}), "
+        f"PoseNCE κ={config.pose_nce} τ={config.tau} {config.step_config().weighting}, {config.precision}"
+    )
+    log.record({"kind": "config", "step": step, **config.as_dict()})
+    return Run(
+        config=config,
+        log=log,
+        dataset=entry,
+        table_path=table_path,
+        root=root,
+        train_rows=train_rows,
+        val_groups=val_groups,
+        val_rows=val_rows,
+        class_order=order,
+        per_epoch=per_epoch,
+        total_steps=total_steps,
+        decay_step=decay_step,
+        devices=devices,
+        process_index=process_index,
+        process_count=process_count,
+        p_step=p_step,
+        rng_data=jax.random.key_data(key).tolist(),
+        replicated=ts.replicate((params, state, opt_state), devices),
+        step=step,
+        last_saved=last_saved,
+    )
+
+
+def check_resumable(meta: dict, config: TrainConfig, per_epoch: int, path: str) -> None:
+    """ValueError naming every trajectory option that differs from the checkpoint's run."""
+    saved = meta.get("config", {}) if isinstance(meta.get("config"), dict) else {}
+    differ = []
+    for name, value in config.trajectory().items():
+        before = saved.get(name)
+        if _comparable(name, before) != _comparable(name, value):
+            differ.append(f"--{name.replace('_', '-')}: {before!r} -> {value!r}")
+    if meta.get("steps_per_epoch") != per_epoch:
+        differ.append(f"steps per epoch: {meta.get('steps_per_epoch')} -> {per_epoch}")
+    if differ:
+        raise ValueError(f"cannot resume {path} with different settings: " + "; ".join(differ))
+
+
+def _comparable(name: str, value):
+    """Paths compare resolved (a table given relative and absolute is the same table)."""
+    if name in ("dataset", "init") and isinstance(value, str) and os.path.exists(value):
+        return os.path.realpath(value)
+    return value
+
+
+# -------------------------------------------------------------------------------------------------- steps
+
+
+def _save(run: Run, current_step: int) -> None:
+    from pcjax import checkpoint
+    from pcjax import train_step as ts
+
+    if not run.is_main or (run.last_saved and run.last_saved.endswith(f"step-{current_step:09d}")):
+        return
+    host_params, host_state, host_opt = ts.unreplicate(run.replicated)
+    meta = {
+        "step": current_step,
+        "epoch": current_step // run.per_epoch,
+        "step_in_epoch": current_step % run.per_epoch,
+        "steps_per_epoch": run.per_epoch,
+        "rng": run.rng_data,
+        "config": run.config.as_dict(),
+    }
+    run.last_saved = checkpoint.save(run.out, params=host_params, state=host_state, opt_state=host_opt, meta=meta)
+
+
+def _finish_step(run: Run, done_step: int, metrics, sums: dict) -> None:
+    """Check, report and log the metrics of step `done_step` (1-based); add them to the epoch's sums."""
+    from pcjax import train_step as ts
+
+    metrics = {k: float(v) for k, v in ts.unreplicate(metrics).items()}
+    epoch_of, in_epoch = (done_step - 1) // run.per_epoch, (done_step - 1) % run.per_epoch + 1
+    if metrics["finite"] != 1.0:
+        raise NonFiniteLoss(
+            f"non-finite loss ({metrics['loss']}) or gradient (norm {metrics['grad_norm']}) at step {done_step} "
+            f"(epoch {epoch_of + 1}, batch {in_epoch} of {run.per_epoch}); the step was discarded. "
+            f"Last good checkpoint: {run.last_saved or 'none'}"
+        )
+    note = f"epoch {epoch_of + 1}/{run.config.epochs} | loss {metrics['loss']:.3f} acc30 {metrics['acc30']:.3f}"
+    run.rate = run.progress.update(done_step * run.config.bs, note=note)
+    lr_now = run.config.lr * (0.1 if done_step - 1 >= run.decay_step else 1.0)
+    elapsed = round(time.perf_counter() - run.start_time, 3)
+    record = {"kind": "step", "step": done_step, "epoch": epoch_of + 1, "lr": lr_now, "time_s": elapsed}
+    run.log.record(record | {k: round(v, 6) for k, v in metrics.items() if k != "finite"})
+    for name in ("loss", "loss_angle", "loss_nce", "acc30"):
+        sums[name] = sums.get(name, 0.0) + metrics[name]
+    sums["count"] = sums.get("count", 0) + 1
+
+
+def train_epoch(run: Run) -> dict:
+    """Steps from run.step to the end of its epoch (or to total_steps). Returns the sums of the step metrics."""
+    from pcjax import train_step as ts
+    from pcjax.data import loader
+
+    config, epoch = run.config, run.step // run.per_epoch
+    sums = {}
+    batches = loader.train_batches(
+        run.train_rows,
+        run.root,
+        batch_size=config.bs,
+        seed=config.seed,
+        epoch=epoch,
+        image_size=config.image_size,
+        flip=config.flip,
+        rot_deg=config.rot,
+        start_step=run.step - epoch * run.per_epoch,
+        workers=config.workers,
+        process_index=run.process_index,
+        process_count=run.process_count,
+    )
+    with batches:
+        # Metrics are read one step late, so the host prepares batch n+1 while the devices run step n.
+        # The step whose metrics are checked last is always the one a checkpoint or validation will see.
+        pending = None
+        for batch in batches:
+            device_batch = ts.device_batch(batch, len(run.devices), flip=config.flip, rotate=bool(config.rot))
+            *new_replicated, metrics = run.p_step(*run.replicated, device_batch)
+            run.replicated = tuple(new_replicated)
+            if pending is not None:
+                _finish_step(run, *pending, sums)
+            run.step += 1
+            pending = (run.step, metrics)
+            saving = config.save_every and run.step % config.save_every == 0
+            if saving or run.step >= run.total_steps or run.step % run.per_epoch == 0:
+                _finish_step(run, *pending, sums)
+                pending = None
+                if saving:
+                    _save(run, run.step)
+            if run.step >= run.total_steps:
+                break
+    return sums
+
+
+def end_of_epoch(run: Run, sums: dict) -> None:
+    """After a whole epoch: validate (process 0), log the epoch record and checkpoint."""
+    count = sums.pop("count", 0)
+    if run.step % run.per_epoch or not count:
+        return
+    epoch = run.step // run.per_epoch
+    entry = {"kind": "epoch", "step": run.step, "epoch": epoch, "images_per_s": run.rate}
+    entry.update({f"train_{k}": v / count for k, v in sums.items()})
+    if run.is_main and run.config.eval:
+        params, state = run.host_model()
+        summary = evaluation.evaluate(
+            params,
+            state,
+            run.val_rows,
+            run.root,
+            order=run.class_order,
+            batch_size=run.config.eval_bs,
+            image_size=run.config.image_size,
+        )[0]
+        entry.update({"val_acc30": summary["mean"]["acc30"], "val_mederr": summary["mean"]["mederr"]})
+        entry.update({"val_acc30_global": summary["global"]["acc30"]})
+        run.log.info(
+            f"epoch {epoch}: train loss {entry['train_loss']:.3f} acc30 {entry['train_acc30']:.3f} | "
+            f"val acc30 {entry['val_acc30']:.3f} mederr {entry['val_mederr']:.1f}° (class means) | "
+            f"{format_duration(time.perf_counter() - run.start_time)} elapsed"
+        )
+    run.log.record(entry)
+    _save(run, run.step)
+
+
+# ------------------------------------------------------------------------------------------------- the end
+
+
+def finish(run: Run) -> None:
+    """Last checkpoint, weights file, curves and (process 0, unless --no-eval) the final report."""
+    from pcjax import model
+
+    _save(run, run.step)
+    run.log.info(f"training done: {run.step} steps in {format_duration(time.perf_counter() - run.start_time)}")
+    if not run.is_main:
+        return
+    params, state = run.host_model()
+    weights = os.path.join(run.out, "weights.safetensors")
+    meta = {"image_size": str(run.config.image_size), "step": str(run.step), "dataset": run.config.dataset}
+    model.save(weights, params, state, metadata=meta)
+    run.log.info(f"wrote {weights}")
+    report.plot_curves(run.log.metrics_path, os.path.join(run.out, "curves.png"))
+    if run.config.eval:
+        final_report(run, params, state)
+
+
+def final_report(run: Run, params, state) -> None:
+    """Per-class Acc30 / MedErr on each validation group (synthetic: seen and unseen classes), chance and a
+    prior-only baseline, the paper's figures where they exist; eval.json and eval.png in the run folder."""
+    from pcjax import metrics
+    from pcjax.data import table as tables
+
+    log, config = run.log, run.config
+    chance = evaluation.uniform_chance_acc(30.0)
+    chance_median = evaluation.uniform_chance_median_deg()
+    result = {"chance_acc30_uniform": chance, "chance_mederr_uniform": chance_median, "groups": {}}
+    summaries = {}
+    evaluated = evaluation.evaluate_groups(
+        params,
+        state,
+        run.val_groups,
+        run.root,
+        order=run.class_order,
+        train_angles=tables.angles_of(run.train_rows),
+        batch_size=config.eval_bs,
+        image_size=config.image_size,
+    )
+    for name, group in evaluated.items():
+        summary, prior, rows = group["summary"], group["mean_pose_baseline"], group["rows"]
+        summaries[name] = summary
+        result["groups"][name] = {"summary": summary, "mean_pose_baseline": prior}
+        log.info(f"\n{name} classes ({tables.num_rows(rows)} objects):\n{metrics.format_table(summary)}")
+        log.info(
+            f"  prior-only baseline (always the training set's mean pose): acc30 {prior['mean']['acc30']:.3f}, "
+            f"mederr {prior['mean']['mederr']:.1f}° (class means)"
+        )
+    log.info(
+        f"chance: uniformly random rotations have acc30 = (θ - sin θ)/π at θ = 30° = {chance:.4f} "
+        f"and mederr {chance_median:.1f}°"
+    )
+    reference = evaluation.paper_rows(evaluation.read_paper_tables(), run.dataset.paper_key)
+    if reference and len(summaries) == 1:
+        log.info(
+            "\nside by side with the paper:\n" + evaluation.side_by_side(next(iter(summaries.values())), reference)
+        )
+    atomic_write_json(os.path.join(run.out, "eval.json"), result)
+    report.bar_chart(os.path.join(run.out, "eval.png"), summaries, f"{config.dataset}: {config.arch}", reference)
+    log.info(f"wrote {os.path.join(run.out, 'eval.json')} and eval.png")
+
+
+def train(config: TrainConfig, log: RunLog, resume: bool = False) -> int:
+    """Run training to config.epochs (or config.steps), from the newest checkpoint with `resume`; returns 0.
+    Raises NonFiniteLoss, ValueError, OSError."""
+    run = setup(config, log, resume)
+    total_images = run.total_steps * config.bs
+    run.progress = Progress(
+        total_images, label="training", every_s=config.log_every, skip_first=True, enabled=run.is_main
+    )
+    while run.step < run.total_steps:
+        end_of_epoch(run, train_epoch(run))
+    finish(run)
+    return 0
