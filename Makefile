@@ -2,6 +2,7 @@
 # and `make test` (lint + tests). Both create or reuse .venv.
 VENV ?= .venv
 PY := $(VENV)/bin/python
+PYTEST := $(PY) -m pytest -q -n 2 --dist loadfile
 
 $(VENV)/.base: pyproject.toml
 	python3 -m venv $(VENV)
@@ -13,7 +14,7 @@ $(VENV)/.dev: $(VENV)/.base
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $@
 
-.PHONY: demo test lint bench
+.PHONY: demo test test-fast test-explore lint bench
 demo: $(VENV)/.base
 	$(PY) train.py
 
@@ -21,8 +22,17 @@ lint: $(VENV)/.dev
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 
+# derandomized Hypothesis: the same examples on every clone, every run
 test: lint
-	$(PY) -m pytest -q -n 2 --dist loadfile
+	HYPOTHESIS_PROFILE=ci $(PYTEST)
+
+# the edit-test loop: no lint, no tests marked slow
+test-fast: $(VENV)/.dev
+	HYPOTHESIS_PROFILE=ci $(PYTEST) -m "not slow"
+
+# random Hypothesis examples, 20x as many: hunting for counterexamples (pin what it finds with @example)
+test-explore: $(VENV)/.dev
+	HYPOTHESIS_PROFILE=explore $(PYTEST) -m "not slow"
 
 bench: $(VENV)/.dev
 	$(PY) benchmarks/run_all.py

@@ -1,7 +1,7 @@
 """Training-step throughput: the jitted, pmapped JAX step vs the same recipe in PyTorch, same model and batch.
 
-    python benchmarks/bench_train_step.py                      # CPU table: resnet18 and resnet50, small crops
-    python benchmarks/bench_train_step.py --configs resnet50:224:32 --precision f32 bf16 --no-torch   # a GPU
+    python -m benchmarks.bench_train_step                      # CPU table: resnet18 and resnet50, small crops
+    python -m benchmarks.bench_train_step --configs resnet50:224:32 --precision f32 bf16 --no-torch   # a GPU
 
 One step = the reference recipe on a batch of B originals: encoder + head on the 3B views [original, flipped,
 rotated], encoder on the B positives, angle loss + PoseNCE, backward, Adam-L2 update of encoder and head.
@@ -17,9 +17,6 @@ import sys
 import time
 
 import numpy as np
-
-HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, os.path.join(HERE, os.pardir, "tests"))  # the torch recipe shared with the tests
 
 
 def random_loader_batch(rng, b, size):
@@ -57,10 +54,11 @@ def time_jax(arch, size, b, precision, steps):
 
 
 def time_torch(arch, size, b, steps, device="cpu", warmup=2):
-    """Median seconds per step of the torch recipe (tests/torch_recipe.py) on the same kind of batch."""
+    """Median seconds per step of the torch recipe (tests/support/torch_recipe.py) on the same kind of batch."""
     import torch
-    from torch_models import random_head, random_resnet
-    from torch_recipe import torch_batch, torch_step
+
+    from tests.support.torch_models import random_head, random_resnet
+    from tests.support.torch_recipe import torch_batch, torch_step
 
     torch.set_num_threads(os.cpu_count() or 1)
     encoder = random_resnet(arch, seed=0).to(device)

@@ -16,7 +16,7 @@ report=${OUT:-/tmp}/bench_train_step_gpu.txt
 {
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader || true
   "$PY" -c "import jax, torch; print('jax', jax.__version__, jax.devices()); print('torch', torch.__version__, torch.cuda.is_available())"
-  "$PY" benchmarks/bench_train_step.py --configs resnet50:224:32,resnet18:224:32 --precision f32 bf16 \
+  "$PY" -m benchmarks.bench_train_step --configs resnet50:224:32,resnet18:224:32 --precision f32 bf16 \
     --steps 10 --torch-device cuda
 } 2>&1 | tee "$report"
 echo "wrote $report"

@@ -11,7 +11,8 @@ def main() -> int:
     failures = []
     for script in sorted(HERE.glob("bench_*.py")):
         print(f"\n=== {script.name} ===", flush=True)
-        if subprocess.run([sys.executable, str(script)], cwd=HERE.parent).returncode != 0:
+        module = f"benchmarks.{script.stem}"  # run as modules from the repository root: they import tests.support
+        if subprocess.run([sys.executable, "-m", module], cwd=HERE.parent).returncode != 0:
             failures.append(script.name)
     if failures:
         print(f"\nfailed: {', '.join(failures)}")

@@ -12,6 +12,7 @@ from PIL import Image, ImageEnhance, ImageFilter
 
 from pcjax import pose
 from pcjax.data import augment
+from tests.support.examples import examples
 
 
 def random_image(rng, height, width):
@@ -104,7 +105,7 @@ def torchvision_resize_shape(height, width, size):
     return (new_long, new_short) if width <= height else (new_short, new_long)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=examples(300), deadline=None)
 @given(st.integers(1, 2000), st.integers(1, 2000), st.sampled_from([32, 64, 224, 227]))
 def test_resized_shape_matches_torchvision_rule(height, width, size):
     got = augment.resized_shape(height, width, size)

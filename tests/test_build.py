@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 
 from pcjax.data import build
 from pcjax.data import table as tables
+from tests.support.examples import examples
 
 EMPTY = np.zeros((0, 0))  # MATLAB [] (how the datasets mark a missing value)
 OBJECT_FIELDS = ("class", "view", "bbox", "truncated", "occluded", "difficult", "viewpoint", "cad_index", "anchors")
@@ -337,7 +338,7 @@ def test_pix3d_azimuth_quadrant_cases(cam_position, azimuth):
     assert got == pytest.approx(azimuth, abs=1e-9) and elevation == 0.0
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=examples(200), deadline=None)
 @given(
     st.floats(-10, 10).filter(lambda v: abs(v) > 1e-6),
     st.floats(-10, 10),

@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from pcjax.geometry import euler_to_matrix, geodesic_distance, rotation_error_deg
+from tests.support.examples import examples
 
 euler = jax.jit(euler_to_matrix)
 distance = jax.jit(geodesic_distance)
@@ -96,14 +97,14 @@ def test_float32_accuracy_near_zero_and_pi(theta):
     assert np.max(np.abs(np.arccos(cosine.astype(np.float32)) - theta)) > 3e-7
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=examples(60), deadline=None)
 @given(angle_triples)
 def test_distance_to_itself_is_exactly_zero(angles):
     rotation = euler(angles)
     assert float(distance(rotation, rotation)) == 0.0
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=examples(60), deadline=None)
 @given(angle_triples, angle_triples)
 def test_distance_is_symmetric_and_in_range(angles_a, angles_b):
     ra, rb = euler(angles_a), euler(angles_b)
@@ -112,7 +113,7 @@ def test_distance_is_symmetric_and_in_range(angles_a, angles_b):
     assert 0.0 <= forward <= PI_F32
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=examples(60), deadline=None)
 @given(angle_triples, angle_triples, angle_triples)
 def test_distance_invariant_under_common_rotation(angles_a, angles_b, angles_q):
     ra, rb, q = euler(angles_a), euler(angles_b), euler(angles_q)
@@ -121,7 +122,7 @@ def test_distance_invariant_under_common_rotation(angles_a, angles_b, angles_q):
     assert float(distance(ra @ q, rb @ q)) == pytest.approx(reference, abs=2e-6)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=examples(40), deadline=None)
 @given(st.lists(st.floats(-1e4, 1e4), min_size=6, max_size=6))
 def test_range_for_arbitrary_angles(values):
     angles = np.asarray(values, np.float32).reshape(2, 3)

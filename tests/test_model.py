@@ -5,9 +5,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import torch
-from torch_models import BaselineEstimator, ResNet, random_head, random_resnet
 
 from pcjax import head, model, resnet
+from tests.support.torch_models import BaselineEstimator, ResNet, random_head, random_resnet
 
 REL = 1e-4  # eval-mode float32 outputs, relative to the largest output magnitude
 

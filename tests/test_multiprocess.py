@@ -6,10 +6,10 @@ import socket
 
 import numpy as np
 import pytest
-from cli_runs import launch, records, subprocess_env
 
 from pcjax import checkpoint
 from pcjax.data import synthetic
+from tests.support.cli_runs import launch, records, subprocess_env
 
 STEPS = 3
 RUN = ["--arch", "resnet18", "--image-size", "32", "--bs", "4", "--epochs", "1", "--steps", str(STEPS)]

@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from pcjax.geometry import euler_to_matrix
 from pcjax.pose import BIN_SIZE_DEG, NUM_BINS, decode_bins, encode_bins, flip_angles, rotate_angles
+from tests.support.examples import examples
 
 encode = jax.jit(encode_bins)
 decode = jax.jit(decode_bins)
@@ -68,7 +69,7 @@ def test_encode_keeps_float_labels():
     np.testing.assert_allclose(np.asarray(offsets)[0], [14.7 / 15, 0.3 / 15, 0.3 / 15], atol=2e-6)
 
 
-@settings(max_examples=80, deadline=None)
+@settings(max_examples=examples(80), deadline=None)
 @given(angle_rows)
 def test_encode_decode_round_trip(angles):
     bins, offsets = encode(angles)
@@ -117,7 +118,7 @@ def test_flip_known_cases_and_numpy_type():
     assert isinstance(flip_angles(jnp.asarray(angles, jnp.float32)), jax.Array)
 
 
-@settings(max_examples=80, deadline=None)
+@settings(max_examples=examples(80), deadline=None)
 @given(angle_rows)
 def test_flip_twice_is_identity(angles):
     angles = angles.astype(np.float64)
@@ -125,7 +126,7 @@ def test_flip_twice_is_identity(angles):
     assert np.all((flip_angles(angles)[:, 0] >= 0) & (flip_angles(angles)[:, 0] < 360))
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=examples(40), deadline=None)
 @given(angle_rows)
 def test_flip_is_mirroring_the_rotation(angles):
     """Mirroring x in the image and the object: R(flip(a, e, i)) = S · R(a, e, i) · S with S = diag(-1, 1, 1)."""
@@ -142,7 +143,7 @@ def test_rotate_known_cases_and_wrap():
     np.testing.assert_allclose(rotate_angles(angles[:1], -15.0), [[10.0, 5.0, 155.0]], atol=1e-12)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=examples(60), deadline=None)
 @given(angle_rows, st.floats(-720.0, 720.0))
 def test_rotate_adds_phi_modulo_360(angles, phi):
     angles = angles.astype(np.float64)
@@ -152,7 +153,7 @@ def test_rotate_adds_phi_modulo_360(angles, phi):
     assert np.all(circular_difference(rotated[:, 2], angles[:, 2] + phi) < 1e-9)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=examples(40), deadline=None)
 @given(angle_rows, st.floats(-30.0, 30.0))
 def test_rotate_is_a_turn_about_the_optical_axis(angles, phi):
     """An image rotated CCW by phi shows the object rotated by Rz(phi) in the camera frame."""

@@ -14,11 +14,11 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from cli_runs import REPO, launch, records, subprocess_env
 
 from pcjax import checkpoint, evaluation, model, training
 from pcjax.data import synthetic
 from pcjax.runlog import RunLog
+from tests.support.cli_runs import REPO, launch, records, subprocess_env
 
 train = runpy.run_path(str(REPO / "train.py"), run_name="train_cli")  # the command line's functions, not run
 evaluate = runpy.run_path(str(REPO / "evaluate.py"), run_name="evaluate_cli")
