@@ -12,11 +12,11 @@ import json
 import os
 import re
 import shutil
-import tempfile
 
 import jax
 import numpy as np
 
+from pcjax.files import atomic_folder, write_synced
 from pcjax.model import check_tree, flatten, unflatten
 
 ARRAYS = "arrays.safetensors"
@@ -61,42 +61,37 @@ def unflatten_opt_state(flat: dict, template, source: str = "checkpoint"):
     return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
-def _fsync_write(path, data: bytes) -> None:
-    with open(path, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-
-
 def save(out_dir, *, params, state, opt_state, meta: dict, keep: int = 2) -> str:
     """Write a checkpoint for meta["step"] atomically; prune to the newest `keep`. Returns its folder.
 
     params/state/opt_state: host (or single-device) trees. meta must be JSON-serialisable and hold "step".
+    An old checkpoint is pruned by renaming it to a hidden temporary name first, so a kill mid-deletion never
+    leaves a folder that looks complete; the checkpoint just written is never pruned.
     """
     from safetensors.numpy import save as save_tensors
 
     step = int(meta["step"])
     root = checkpoint_dir(out_dir)
-    os.makedirs(root, exist_ok=True)
     final = os.path.join(root, f"step-{step:09d}")
     tensors = {k: np.asarray(v) for k, v in flatten({"params": params, "state": state}).items()}
     tensors.update(flatten_opt_state(opt_state))
-    tmp = tempfile.mkdtemp(dir=root, prefix=f".tmp-step-{step:09d}-")
-    try:
-        _fsync_write(os.path.join(tmp, ARRAYS), save_tensors(tensors, metadata={"format": "pcjax-train-checkpoint-v1"}))
-        _fsync_write(os.path.join(tmp, META), json.dumps(meta, indent=1, sort_keys=True).encode())
-        if os.path.exists(final):
-            shutil.rmtree(final)
-        os.replace(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    for old in list_checkpoints(out_dir)[:-keep]:
-        shutil.rmtree(old, ignore_errors=True)
-    for name in os.listdir(root):
-        if name.startswith(".tmp-step-") and not name.startswith(os.path.basename(tmp)):
+    with atomic_folder(final) as tmp:
+        write_synced(os.path.join(tmp, ARRAYS), save_tensors(tensors, metadata={"format": "pcjax-train-checkpoint-v1"}))
+        write_synced(os.path.join(tmp, META), json.dumps(meta, indent=1, sort_keys=True).encode())
+    older = [path for path in list_checkpoints(out_dir) if path != final]
+    for old in older[: max(len(older) - (keep - 1), 0)]:
+        _remove(old)
+    for name in os.listdir(root):  # leftovers of runs killed mid-write or mid-prune
+        if name.startswith(".tmp-"):
             shutil.rmtree(os.path.join(root, name), ignore_errors=True)
     return final
+
+
+def _remove(folder: str) -> None:
+    """Delete a checkpoint folder: first renamed out of the listing (atomic), then removed."""
+    doomed = os.path.join(os.path.dirname(folder), f".tmp-old-{os.path.basename(folder)}")
+    os.rename(folder, doomed)
+    shutil.rmtree(doomed, ignore_errors=True)
 
 
 def list_checkpoints(out_dir) -> list:

@@ -5,6 +5,7 @@ the paper's figures, which rows it trains on and which it evaluates (in named gr
 Adding a dataset is one entry of `DATASETS`. Any other annotation table (a CSV path) is the generic "table" kind.
 """
 
+import importlib
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -94,6 +95,15 @@ DATASETS = {
     )
 }
 TABLE = Dataset("table", "")  # any annotation table given by its path
+
+
+def builder_of(entry: Dataset):
+    """The function building `entry`'s table from its raw download: f(raw_root, *, strict, progress) -> (table,
+    report)."""
+    if entry.builder is None:
+        raise ValueError(f"{entry.name} has no builder")
+    module, function = entry.builder.split(":")
+    return getattr(importlib.import_module(module), function)
 
 
 def resolve(dataset: str, data_root: str | None):

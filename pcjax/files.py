@@ -1,15 +1,24 @@
-"""Atomic file writes: readers never see half a file, and a failed write leaves the old file in place."""
+"""Atomic writes of files and folders: readers never see half of one, and a failed write leaves the old one in place.
 
+Both go the same way: write into a temporary sibling (hidden, `.tmp-` prefix), fsync, then rename over the target.
+"""
+
+import contextlib
 import io
 import os
+import shutil
 import tempfile
+
+
+def _umask() -> int:
+    umask = os.umask(0)
+    os.umask(umask)
+    return umask
 
 
 def _default_file_mode() -> int:
     """0o666 less the process umask: the mode open() would give a new file."""
-    umask = os.umask(0)
-    os.umask(umask)
-    return 0o666 & ~umask
+    return 0o666 & ~_umask()
 
 
 def atomic_write_bytes(path, data: bytes) -> None:
@@ -30,6 +39,40 @@ def atomic_write_bytes(path, data: bytes) -> None:
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        raise
+
+
+def write_synced(path, data: bytes) -> None:
+    """Write bytes to a new file and fsync it (for files inside an `atomic_folder`)."""
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+@contextlib.contextmanager
+def atomic_folder(path, *, mode: int | None = None):
+    """Context manager yielding a temporary folder beside `path`; on success it replaces `path` (an existing folder
+    is moved aside and deleted after the rename), on error it is deleted and `path` is untouched.
+
+    mode: permission bits of the folder (default: those of a new folder under the umask, not mkdtemp's 0o700).
+    """
+    path = os.path.abspath(os.fspath(path))
+    parent, name = os.path.split(path)
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(dir=parent, prefix=f".tmp-{name}-")
+    try:
+        os.chmod(tmp, mode if mode is not None else 0o777 & ~_umask())
+        yield tmp
+        if os.path.isdir(path):
+            old = tempfile.mkdtemp(dir=parent, prefix=f".tmp-old-{name}-")
+            os.rename(path, os.path.join(old, name))
+            os.rename(tmp, path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.rename(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
         raise
 
 

@@ -67,7 +67,8 @@ class Progress:
         fraction = min(done / self.total, 1.0) if self.total else 1.0
         bar = "#" * int(20 * fraction)
         line = (
-            f"{self.label}: {done}/{self.total} [{bar:<20}] {self.rate:7.1f} {self.unit}/s ETA {format_duration(eta)}"
+            f"{self.label}: {done}/{self.total} {self.unit} [{bar:<20}] {self.rate:7.1f} {self.unit}/s "
+            f"ETA {format_duration(eta)}"
         )
         line += f" | {note}" if note else ""
         if self.tty:

@@ -122,6 +122,10 @@ def _read_rows(config: TrainConfig, log: RunLog):
     if entry.name == "synthetic":
         ensure_synthetic(table_path, root, config.synthetic_images, log)
     table = tables.read_table(table_path, root=root)
+    unusable = {reason: n for reason, n in tables.select_with_counts(table, split="all")[1].items() if n}
+    if unusable:
+        counts = ", ".join(f"{reason} {n}" for reason, n in unusable.items())
+        log.info(f"{table_path}: rows left out of training and evaluation (nothing to learn from): {counts}")
     train_rows = datasets.training_rows(entry, table, shot=config.shot, seed=config.seed)
     groups, val_rows = entry.eval_groups(table), datasets.evaluation_rows(entry, table)
     return entry, table_path, root, train_rows, groups, val_rows, datasets.class_order(entry, table)

@@ -435,8 +435,8 @@ def test_pix3d_questionable_rows_are_kept_by_default_and_dropped_when_strict(pix
 
 def test_progress_is_reported_per_image(objectnet_root):
     calls = []
-    build.build_objectnet3d(objectnet_root, progress=lambda done, total, rows: calls.append((done, total, rows)))
-    assert calls == [(1, 4, 2), (2, 4, 2), (3, 4, 3), (4, 4, 3)]
+    build.build_objectnet3d(objectnet_root, progress=lambda done, total: calls.append((done, total)))
+    assert calls == [(1, 4), (2, 4), (3, 4), (4, 4)]
 
 
 def test_command_line_writes_a_valid_table(pix3d_root, objectnet_root, tmp_path, capsys):
@@ -447,7 +447,7 @@ def test_command_line_writes_a_valid_table(pix3d_root, objectnet_root, tmp_path,
     assert build.main(["objectnet3d", str(objectnet_root), "--out", str(out)]) == 0
     assert list(tables.read_table(out)["cls_name"]) == ["bed", "sofa", "knife"]
     captured = capsys.readouterr()
-    assert "images/s" in captured.err and "rows/s" in captured.err
+    assert "images/s" in captured.err
     assert "images 4 (skipped: missing_annotation 1), rows 3; dropped: no_viewpoint 0" in captured.out
     os.remove(objectnet_root / "Images" / "n03.JPEG")
     assert build.main(["objectnet3d", str(objectnet_root), "--out", str(out), "--check-images"]) == 1

@@ -26,15 +26,13 @@ import json
 import math
 import os
 import sys
-import time
 
 import numpy as np
 
+from pcjax import datasets
 from pcjax.data import table as tables
 from pcjax.files import atomic_write_bytes
-
-DATASETS = ("pascal3d", "objectnet3d", "pix3d")
-DEFAULT_CSV_NAMES = {"pascal3d": "Pascal3D.csv", "objectnet3d": "ObjectNet3D.csv", "pix3d": "Pix3D.csv"}
+from pcjax.runlog import Progress
 
 
 class BuildError(ValueError):
@@ -187,7 +185,7 @@ def _questionable_filter(table, dataset: str, strict: bool):
 
 
 class _Collector:
-    """Accumulates rows and the report of a build, calling progress(images_done, images_total, rows).
+    """Accumulates rows and the report of a build, calling progress(images_done, images_total).
 
     rows: rows collected so far, before strict drops the questionable ones.
     """
@@ -212,7 +210,7 @@ class _Collector:
     def image_done(self) -> None:
         self.report["images"] += 1
         if self.progress is not None:
-            self.progress(self.report["images"], self.total_images, len(self.columns["im_path"]))
+            self.progress(self.report["images"], self.total_images)
 
     def result(self):
         """(table, report) with the QUESTIONABLE rows counted, and dropped when strict."""
@@ -480,9 +478,6 @@ def build_pix3d(root, *, strict=False, progress=None):
     return collector.result()
 
 
-BUILDERS = {"pascal3d": build_pascal3d, "objectnet3d": build_objectnet3d, "pix3d": build_pix3d}
-
-
 def report_path(csv_path) -> str:
     """Path of the build report beside `csv_path`: Pascal3D.csv -> Pascal3D.build.json."""
     return os.path.splitext(os.fspath(csv_path))[0] + ".build.json"
@@ -510,34 +505,10 @@ def format_report(report: dict) -> str:
 # Command line
 
 
-def _progress_printer(name: str, every_s: float = 1.0):
-    """progress(done, total, rows) callback printing images/s, rows/s and ETA to stderr about every second."""
-    start = time.monotonic()
-    last = [start]
-
-    def report(done: int, total: int, rows: int) -> None:
-        now = time.monotonic()
-        if now - last[0] < every_s and done != total:
-            return
-        last[0] = now
-        elapsed = max(now - start, 1e-9)
-        rate = done / elapsed
-        eta = (total - done) / rate if rate > 0 else math.inf
-        stream = sys.stderr
-        stream.write(
-            f"\r{name}: {done}/{total} images, {rows} rows, {rate:.0f} images/s, {rows / elapsed:.0f} rows/s, "
-            f"ETA {eta:.0f} s"
-        )
-        if done == total:
-            stream.write("\n")
-        stream.flush()
-
-    return report
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m pcjax.data.build", description=__doc__.split("\n")[0])
-    parser.add_argument("dataset", choices=DATASETS)
+    buildable = {name: entry for name, entry in datasets.DATASETS.items() if entry.builder}
+    parser.add_argument("dataset", choices=sorted(buildable))
     parser.add_argument("raw_root", help="folder of the raw download (im_path values are relative to it)")
     parser.add_argument("--out", help="CSV to write (default RAW_ROOT/<Dataset>.csv); the report goes beside it")
     parser.add_argument(
@@ -547,10 +518,11 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--check-images", action="store_true", help="also check that images exist and hold the boxes")
     args = parser.parse_args(argv)
-    out = args.out or os.path.join(args.raw_root, DEFAULT_CSV_NAMES[args.dataset])
+    entry = buildable[args.dataset]
+    out = args.out or os.path.join(args.raw_root, entry.table_file)
     try:
-        build = BUILDERS[args.dataset]
-        table, report = build(args.raw_root, strict=args.strict, progress=_progress_printer(args.dataset))
+        progress = Progress(0, label=args.dataset, every_s=2.0)
+        table, report = datasets.builder_of(entry)(args.raw_root, strict=args.strict, progress=progress)
         tables.write_table(out, table)
         write_report(report_path(out), report)
     except (BuildError, tables.TableError) as error:

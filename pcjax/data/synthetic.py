@@ -12,16 +12,15 @@ on (seed, k), so a dataset is reproducible byte for byte from its seed.
 import argparse
 import math
 import os
-import shutil
 import sys
-import tempfile
-import time
 
 import cv2
 import numpy as np
 
 from pcjax.data import table as tables
 from pcjax.data.render import FILL_FRACTION, MIRROR_SYMMETRIC, NUM_VARIANTS, SHAPES, mask_box, render
+from pcjax.files import atomic_folder
+from pcjax.runlog import Progress
 
 __all__ = [
     "SHAPES",
@@ -151,18 +150,6 @@ def _prepare_target(out_dir: str, overwrite: bool) -> None:
         raise FileExistsError(f"{out_dir}: folder exists and is not empty (pass overwrite=True / --overwrite)")
 
 
-def _move_into_place(temp_dir: str, out_dir: str) -> None:
-    """Rename the finished temp folder to out_dir, replacing an existing out_dir."""
-    if not os.path.exists(out_dir):
-        os.rename(temp_dir, out_dir)
-        return
-    parent, name = os.path.split(out_dir)
-    old = tempfile.mkdtemp(prefix=f".{name}.old-", dir=parent)
-    os.rename(out_dir, os.path.join(old, name))
-    os.rename(temp_dir, out_dir)
-    shutil.rmtree(old)
-
-
 def build_dataset(
     out_dir, *, images: int, seed: int, size: int = 128, val_fraction: float = 0.2, overwrite=False, progress=None
 ):
@@ -180,10 +167,7 @@ def build_dataset(
         raise ValueError(f"val_fraction must be in [0, 1], got {val_fraction}")
     out_dir = os.path.abspath(os.fspath(out_dir))
     _prepare_target(out_dir, overwrite)
-    parent, name = os.path.split(out_dir)
-    os.makedirs(parent, exist_ok=True)
-    temp_dir = tempfile.mkdtemp(prefix=f".{name}.tmp-", dir=parent)
-    try:
+    with atomic_folder(out_dir) as temp_dir:
         os.mkdir(os.path.join(temp_dir, "images"))
         columns = {column: [] for column in tables.COLUMNS}
         for index in range(images):
@@ -213,43 +197,8 @@ def build_dataset(
                 columns[column].append(value)
             if progress is not None:
                 progress(index + 1, images)
-        tables.write_table(os.path.join(temp_dir, "annotations.csv"), _as_table(columns))
-        _move_into_place(temp_dir, out_dir)
-    except BaseException:
-        shutil.rmtree(temp_dir, ignore_errors=True)
-        raise
+        tables.write_table(os.path.join(temp_dir, "annotations.csv"), tables.from_columns(columns))
     return os.path.join(out_dir, "annotations.csv")
-
-
-def _as_table(columns):
-    table = {}
-    for name in tables.COLUMNS:
-        if name in tables.STRING_COLUMNS:
-            table[name] = np.array(columns[name], dtype=str)
-        elif name in tables.INT_COLUMNS:
-            table[name] = np.array(columns[name], dtype=np.int64)
-        else:
-            table[name] = np.array(columns[name], dtype=np.float64)
-    return table
-
-
-class _Progress:
-    """Prints done/total, images/s and ETA to stderr at most a few times per second."""
-
-    def __init__(self, interval_s: float = 0.5):
-        self.start = time.perf_counter()
-        self.last = -math.inf
-        self.interval_s = interval_s
-
-    def __call__(self, done: int, total: int) -> None:
-        now = time.perf_counter()
-        if now - self.last < self.interval_s and done < total:
-            return
-        self.last = now
-        rate = done / max(now - self.start, 1e-9)
-        eta = (total - done) / rate
-        end = "\n" if done == total else ""
-        print(f"\r{done}/{total} images  {rate:7.1f} images/s  ETA {eta:6.1f} s", end=end, file=sys.stderr, flush=True)
 
 
 def main(argv=None) -> int:
@@ -269,7 +218,7 @@ def main(argv=None) -> int:
             size=args.size,
             val_fraction=args.val_fraction,
             overwrite=args.overwrite,
-            progress=_Progress(),
+            progress=Progress(args.images, label="rendering", every_s=2.0),
         )
     except (ValueError, FileExistsError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
