@@ -26,6 +26,13 @@ _MODULES = (
     "data",
     "train_step",
     "checkpoint",
+    "config",
+    "datasets",
+    "evaluation",
+    "inference",
+    "report",
+    "runlog",
+    "training",
 )
 
 __all__ = [*_FUNCTIONS, *_MODULES]

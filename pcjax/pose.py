@@ -97,3 +97,8 @@ POSE_VIEWS = ("original", "flipped", "rotated")  # the pose-variant training vie
 def pose_views(*, flip: bool, rotate: bool) -> tuple:
     """The training views the angle loss sees, in the order of POSE_VIEWS: original, flipped?, rotated?."""
     return tuple(v for v in POSE_VIEWS if v == "original" or (v == "flipped" and flip) or (v == "rotated" and rotate))
+
+
+def bin_confidences(outputs):
+    """Head outputs dict -> (N, 3) softmax probability of the chosen (argmax) bin of azimuth, elevation, in-plane."""
+    return jnp.stack([jnp.max(jax.nn.softmax(outputs[f"cls_{name}"], axis=-1), axis=-1) for name in ANGLE_NAMES], -1)

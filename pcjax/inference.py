@@ -1,0 +1,83 @@
+"""Viewpoints of the objects in an image: image + boxes in, angles (degrees) and bin confidences out.
+
+For users' own code, `evaluate.py --images` and the MCAP tools. Crops go through the evaluation preprocessing
+(pcjax.data.preprocess_crop) and are predicted in batches of a fixed size (the last one padded), so one compiled
+program serves every call with the same batch size and crop size.
+"""
+
+import jax
+import numpy as np
+
+from pcjax import model
+from pcjax.data import preprocess_crop
+from pcjax.pose import bin_confidences, decode_bins
+
+
+@jax.jit
+def predict_with_confidence(params, state, images):
+    """images (N, S, S, 3) preprocessed crops -> (angles (N, 3) degrees, dataset convention; confidences (N, 3),
+    the softmax probability of the chosen bin of azimuth, elevation and in-plane rotation)."""
+    outputs, _ = model.apply(params, state, images, train=False)
+    return decode_bins(outputs), bin_confidences(outputs)
+
+
+def whole_image_box(image) -> tuple:
+    """(left, upper, right, lower) of the whole image, pixels, right/lower exclusive."""
+    height, width = image.shape[:2]
+    return (0.0, 0.0, float(width), float(height))
+
+
+def check_boxes(boxes, image_shape, where: str = "boxes"):
+    """(K, 4) float64 boxes (left, upper, right, lower) -> the same array; ValueError naming the first bad one
+    (not finite, empty, or not overlapping the image)."""
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    height, width = image_shape[:2]
+    for k, (left, upper, right, lower) in enumerate(boxes):
+        if not np.isfinite([left, upper, right, lower]).all():
+            raise ValueError(f"{where}[{k}]: box {boxes[k].tolist()} is not finite")
+        if right <= left or lower <= upper:
+            raise ValueError(f"{where}[{k}]: box {boxes[k].tolist()} is empty (right <= left or lower <= upper)")
+        if right <= 0 or lower <= 0 or left >= width or upper >= height:
+            raise ValueError(f"{where}[{k}]: box {boxes[k].tolist()} lies outside the {width}x{height} image")
+    return boxes
+
+
+def predict_crops(params, state, crops, *, batch_size: int = 32):
+    """(N, S, S, 3) preprocessed crops -> (angles (N, 3) degrees, confidences (N, 3)) as numpy, in fixed-size
+    batches (the last one zero-padded)."""
+    crops = np.asarray(crops, np.float32)
+    n = len(crops)
+    angles, confidences = np.zeros((n, 3), np.float32), np.zeros((n, 3), np.float32)
+    for start in range(0, n, batch_size):
+        batch = crops[start : start + batch_size]
+        count = len(batch)
+        if count < batch_size:
+            batch = np.concatenate([batch, np.zeros((batch_size - count, *batch.shape[1:]), np.float32)])
+        got_angles, got_confidences = predict_with_confidence(params, state, batch)
+        angles[start : start + count] = np.asarray(got_angles)[:count]
+        confidences[start : start + count] = np.asarray(got_confidences)[:count]
+    return angles, confidences
+
+
+def padded_batch(count: int, batch_size: int) -> int:
+    """Batch size for `count` crops: the next power of two, at most batch_size (few compiled shapes, little
+    padding)."""
+    return min(batch_size, 1 << max(count - 1, 0).bit_length())
+
+
+def predict_objects(params, state, image_rgb_uint8, boxes=None, *, image_size: int = 224, batch_size: int = 32):
+    """Viewpoints of the objects of one image.
+
+    image_rgb_uint8: (H, W, 3) RGB. boxes: (K, 4) (left, upper, right, lower) pixels, right/lower exclusive; None:
+    the whole image is one object. Returns {"boxes": (K, 4), "angles": (K, 3) degrees (azimuth, elevation,
+    in-plane; dataset convention), "confidence": (K, 3) softmax probability of each chosen bin}.
+    """
+    image = np.asarray(image_rgb_uint8)
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"image must be (H, W, 3) uint8 RGB, got {image.shape} {image.dtype}")
+    boxes = check_boxes([whole_image_box(image)] if boxes is None else boxes, image.shape)
+    if len(boxes) == 0:
+        return {"boxes": boxes, "angles": np.zeros((0, 3), np.float32), "confidence": np.zeros((0, 3), np.float32)}
+    crops = np.stack([preprocess_crop(image, box, size=image_size) for box in boxes])
+    angles, confidence = predict_crops(params, state, crops, batch_size=padded_batch(len(boxes), batch_size))
+    return {"boxes": boxes, "angles": angles, "confidence": confidence}
