@@ -250,6 +250,24 @@ def _object_row(
     )
 
 
+def _collect_objects(collector, mat_path, *, keep, has_keypoints, cls_name, **fields) -> None:
+    """Add a row per object of a MATLAB annotation file that `keep(obj)` accepts (no viewpoint: counted as dropped),
+    then count the image as done. has_keypoints / cls_name: callables of the object; fields: the other row fields."""
+    record = _load_record(mat_path)
+    for index, obj in enumerate(_objects(record, mat_path)):
+        if not keep(obj):
+            continue
+        viewpoint = _substruct(_field(obj, "viewpoint"))
+        angles = None if viewpoint is None else _viewpoint_angles(viewpoint)
+        if angles is None:
+            collector.drop("no_viewpoint")
+            continue
+        where = f"{mat_path}: object {index}"
+        row_fields = {"cls_name": cls_name(obj), "index": index, "has_keypoints": has_keypoints(obj), **fields}
+        collector.add(_object_row(obj, viewpoint, angles, where, **row_fields))
+    collector.image_done()
+
+
 def _objects(record, path):
     objects = _field(record, "objects")
     if objects is None:
@@ -320,32 +338,17 @@ def build_pascal3d(root, *, classes=tables.PASCAL3D_CLASSES, strict=False, progr
         mat_path = os.path.join(root, "Annotations", folder, f"{im_name}.mat")
         if not os.path.exists(mat_path):
             raise BuildError(f"{mat_path}: annotation of image Images/{folder}/{image} is missing")
-        record = _load_record(mat_path)
-        for index, obj in enumerate(_objects(record, mat_path)):
-            if _text(_field(obj, "class")) != cls:
-                continue
-            where = f"{mat_path}: object {index}"
-            viewpoint = _substruct(_field(obj, "viewpoint"))
-            angles = None if viewpoint is None else _viewpoint_angles(viewpoint)
-            if angles is None:
-                collector.drop("no_viewpoint")
-                continue
-            collector.add(
-                _object_row(
-                    obj,
-                    viewpoint,
-                    angles,
-                    where,
-                    source=database,
-                    subset=subset,
-                    cls_name=cls,
-                    im_name=im_name,
-                    index=index,
-                    has_keypoints=_pascal_has_keypoints(obj),
-                    im_path=f"Images/{folder}/{image}",
-                )
-            )
-        collector.image_done()
+        _collect_objects(
+            collector,
+            mat_path,
+            keep=lambda obj, cls=cls: _text(_field(obj, "class")) == cls,
+            has_keypoints=_pascal_has_keypoints,
+            source=database,
+            subset=subset,
+            cls_name=lambda obj, cls=cls: cls,
+            im_name=im_name,
+            im_path=f"Images/{folder}/{image}",
+        )
     return collector.result()
 
 
@@ -373,30 +376,17 @@ def build_objectnet3d(root, *, strict=False, progress=None):
         if not os.path.exists(mat_path):
             collector.skip_image("missing_annotation")
             continue
-        record = _load_record(mat_path)
-        for index, obj in enumerate(_objects(record, mat_path)):
-            where = f"{mat_path}: object {index}"
-            viewpoint = _substruct(_field(obj, "viewpoint"))
-            angles = None if viewpoint is None else _viewpoint_angles(viewpoint)
-            if angles is None:
-                collector.drop("no_viewpoint")
-                continue
-            collector.add(
-                _object_row(
-                    obj,
-                    viewpoint,
-                    angles,
-                    where,
-                    source=tables.OBJECTNET3D_SOURCE,
-                    subset=subset,
-                    cls_name=_text(_field(obj, "class")),
-                    im_name=im_name,
-                    index=index,
-                    has_keypoints=_objectnet3d_has_keypoints(obj),
-                    im_path=f"Images/{im_name}.JPEG",
-                )
-            )
-        collector.image_done()
+        _collect_objects(
+            collector,
+            mat_path,
+            keep=lambda obj: True,
+            has_keypoints=_objectnet3d_has_keypoints,
+            source=tables.OBJECTNET3D_SOURCE,
+            subset=subset,
+            cls_name=lambda obj: _text(_field(obj, "class")),
+            im_name=im_name,
+            im_path=f"Images/{im_name}.JPEG",
+        )
     return collector.result()
 
 
