@@ -40,16 +40,7 @@ def stage_times(images: int, size: int, seed: int = 0) -> dict:
         t1 = time.perf_counter()
         background = synthetic.random_background(rng, size)
         t2 = time.perf_counter()
-        image, mask = synthetic.render(
-            scene["shape"],
-            scene["angles"],
-            size=size,
-            scale=scene["scale"],
-            center=scene["center"],
-            background=background,
-            distance=scene["distance"],
-            variant=scene["variant"],
-        )
+        image, mask = synthetic.render_scene(scene, background)
         t3 = time.perf_counter()
         rendering.mask_box(mask)
         t4 = time.perf_counter()

@@ -110,18 +110,22 @@ def render_sample(seed: int, index: int, size: int = 128):
     """Image `index` of the dataset of `seed` -> (image uint8 RGB (size, size, 3), box (4,) ints, scene dict)."""
     rng = np.random.default_rng([seed, index])
     scene = sample_scene(rng, size)
-    background = random_background(rng, size)
-    image, mask = render(
+    image, mask = render_scene(scene, random_background(rng, size))
+    return image, mask_box(mask), scene
+
+
+def render_scene(scene: dict, background):
+    """A scene of `sample_scene` on a (S, S, 3) uint8 background -> (image uint8 RGB, mask bool)."""
+    return render(
         scene["shape"],
         scene["angles"],
-        size=size,
+        size=background.shape[0],
         scale=scene["scale"],
         center=scene["center"],
         background=background,
         distance=scene["distance"],
         variant=scene["variant"],
     )
-    return image, mask_box(mask), scene
 
 
 def _is_val(seed: int, index: int, shape: str, val_fraction: float) -> bool:
