@@ -2,15 +2,17 @@
 
 For users' own code, `evaluate.py --images` and the MCAP tools. Crops go through the evaluation preprocessing
 (pcjax.data.preprocess_crop) and are predicted in batches of a fixed size (the last one padded), so one compiled
-program serves every call with the same batch size and crop size.
+program serves every call with the same batch size and crop size. Test-time flip aggregation (the reference's
+--AggFlip): `aggregate_flip`.
 """
 
+import cv2
 import jax
 import numpy as np
 
 from pcjax import model
-from pcjax.data import preprocess_crop
-from pcjax.pose import bin_confidences, decode_bins
+from pcjax.data import augment, preprocess_crop
+from pcjax.pose import bin_confidences, decode_bins, flip_angles
 
 
 @jax.jit
@@ -19,6 +21,38 @@ def predict_with_confidence(params, state, images):
     the softmax probability of the chosen bin of azimuth, elevation and in-plane rotation)."""
     outputs, _ = model.apply(params, state, images, train=False)
     return decode_bins(outputs), bin_confidences(outputs)
+
+
+@jax.jit
+def predict_with_features(params, state, images):
+    """images (N, S, S, 3) preprocessed crops -> (angles (N, 3) degrees, confidences (N, 3), encoder features
+    (N, D)): predict_with_confidence plus the pooled features (for t-SNE plots)."""
+    feats, _ = model.features(params, state, images, train=False)
+    outputs, _ = model.head_apply(params, state, feats, train=False)
+    return decode_bins(outputs), bin_confidences(outputs), feats
+
+
+def aggregate_flip(angles, confidence, angles_mirror, confidence_mirror):
+    """Test-time flip aggregation, as the reference's --AggFlip.
+
+    angles, confidence: (N, 3) degrees and bin confidences predicted on the crops; *_mirror: the same on their
+    horizontal mirrors. The mirror's angles are un-flipped with (360 − a, e, −i) (pose.flip_angles); per object the
+    prediction whose azimuth bin has the higher softmax probability is kept (the original on a tie). Returns
+    (angles (N, 3) degrees, confidence (N, 3), mirrored (N,) bool: True where the mirror's prediction was kept).
+    """
+    angles, confidence = np.asarray(angles, np.float32), np.asarray(confidence, np.float32)
+    unflipped = flip_angles(np.asarray(angles_mirror, np.float64)).astype(np.float32)
+    confidence_mirror = np.asarray(confidence_mirror, np.float32)
+    mirrored = confidence_mirror[:, 0] > confidence[:, 0]
+    pick = mirrored[:, None]
+    return np.where(pick, unflipped, angles), np.where(pick, confidence_mirror, confidence), mirrored
+
+
+def mirrored_crop(image_rgb_uint8, box, size: int = 224):
+    """Evaluation crop of the horizontal mirror of a box: crop, flip, resize-and-pad, normalise (as the loader's
+    "images_flipped": flipped before the padding) -> (size, size, 3) float32."""
+    region = cv2.flip(np.ascontiguousarray(augment.crop(image_rgb_uint8, box)), 1)
+    return augment.normalize(augment.resize_pad(region, size))
 
 
 def whole_image_box(image) -> tuple:
@@ -65,19 +99,39 @@ def padded_batch(count: int, batch_size: int) -> int:
     return min(batch_size, 1 << max(count - 1, 0).bit_length())
 
 
-def predict_objects(params, state, image_rgb_uint8, boxes=None, *, image_size: int = 224, batch_size: int = 32):
+def predict_objects(
+    params,
+    state,
+    image_rgb_uint8,
+    boxes=None,
+    *,
+    image_size: int = 224,
+    batch_size: int = 32,
+    flip_aggregation: bool = False,
+):
     """Viewpoints of the objects of one image.
 
     image_rgb_uint8: (H, W, 3) RGB. boxes: (K, 4) (left, upper, right, lower) pixels, right/lower exclusive; None:
-    the whole image is one object. Returns {"boxes": (K, 4), "angles": (K, 3) degrees (azimuth, elevation,
-    in-plane; dataset convention), "confidence": (K, 3) softmax probability of each chosen bin}.
+    the whole image is one object. flip_aggregation: also predict on each crop's mirror and keep the more
+    confident azimuth (`aggregate_flip`). Returns {"boxes": (K, 4), "angles": (K, 3) degrees (azimuth,
+    elevation, in-plane; dataset convention), "confidence": (K, 3) softmax probability of each chosen bin,
+    "mirrored": (K,) bool, True where the mirror's prediction was kept}.
     """
     image = np.asarray(image_rgb_uint8)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise ValueError(f"image must be (H, W, 3) uint8 RGB, got {image.shape} {image.dtype}")
     boxes = check_boxes([whole_image_box(image)] if boxes is None else boxes, image.shape)
-    if len(boxes) == 0:
-        return {"boxes": boxes, "angles": np.zeros((0, 3), np.float32), "confidence": np.zeros((0, 3), np.float32)}
-    crops = np.stack([preprocess_crop(image, box, size=image_size) for box in boxes])
-    angles, confidence = predict_crops(params, state, crops, batch_size=padded_batch(len(boxes), batch_size))
-    return {"boxes": boxes, "angles": angles, "confidence": confidence}
+    count = len(boxes)
+    if count == 0:
+        empty = np.zeros((0, 3), np.float32)
+        return {"boxes": boxes, "angles": empty, "confidence": empty, "mirrored": np.zeros(0, bool)}
+    crops = [preprocess_crop(image, box, size=image_size) for box in boxes]
+    if flip_aggregation:
+        crops += [mirrored_crop(image, box, size=image_size) for box in boxes]
+    angles, confidence = predict_crops(params, state, np.stack(crops), batch_size=padded_batch(len(crops), batch_size))
+    mirrored = np.zeros(count, bool)
+    if flip_aggregation:
+        angles, confidence, mirrored = aggregate_flip(
+            angles[:count], confidence[:count], angles[count:], confidence[count:]
+        )
+    return {"boxes": boxes, "angles": angles, "confidence": confidence, "mirrored": mirrored}

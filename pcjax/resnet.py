@@ -83,6 +83,8 @@ def arch_of(params) -> str:
 
 def _conv_bn(params, state, new_state, x, conv, bn, *, stride, padding, train, axis_name):
     y = nn.conv2d(x, params[conv]["weight"], stride=stride, padding=padding)
+    if bn not in params:  # batch norm folded into the conv (pcjax.fold): eval only
+        return y + params[conv]["bias"].astype(y.dtype)
     y, new_state[bn] = nn.batch_norm(params[bn], state[bn], y, train=train, axis_name=axis_name)
     return y
 
