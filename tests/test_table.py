@@ -412,3 +412,60 @@ def test_line_numbers_follow_multiline_cells_and_blank_lines(tmp_path):
     write_csv(path, tables.COLUMNS, rows)
     with pytest.raises(tables.TableError, match=r"lines.csv: row 2 \(line 5\): column 'azimuth' is not a number"):
         tables.read_table(path)
+
+
+def test_non_utf8_table_names_the_file_and_the_line(tmp_path):
+    path = tmp_path / "latin1.csv"
+    rows = [[valid_record()[c] for c in tables.COLUMNS], [valid_record(cls_name="caf\xe9")[c] for c in tables.COLUMNS]]
+    with open(path, "w", newline="", encoding="latin-1") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(tables.COLUMNS)
+        writer.writerows(rows)
+    with pytest.raises(tables.TableError, match=r"latin1.csv: line 3: not UTF-8 text \(byte 0xe9 at column 15\)"):
+        tables.read_table(path)
+
+
+def test_duplicate_header_columns_are_refused(tmp_path):
+    path = tmp_path / "dup.csv"
+    header = [*tables.COLUMNS, "azimuth"]
+    write_csv(path, header, [[valid_record()[c] for c in header]])
+    with pytest.raises(tables.TableError, match=r"dup.csv: line 1 \(header\): column 'azimuth' appears twice"):
+        tables.read_table(path)
+
+
+def test_rows_longer_than_the_header_are_refused(tmp_path):
+    path = tmp_path / "long.csv"
+    rows = [[valid_record()[c] for c in tables.COLUMNS]] * 2
+    write_csv(path, tables.COLUMNS, [rows[0], [*rows[1], "stray"]])
+    with pytest.raises(tables.TableError, match=r"long.csv: row 2 \(line 3\): 20 values, the header has 19 columns"):
+        tables.read_table(path)
+
+
+def test_check_images_names_rows_by_image_and_object_and_counts_by_reason(tmp_path):
+    rng = np.random.default_rng(9)
+    os.makedirs(tmp_path / "Images")
+    cv2.imwrite(str(tmp_path / "Images" / "a.jpg"), rng.integers(0, 256, (40, 60, 3), dtype=np.uint8))
+    table = tables.from_columns(
+        {
+            **{name: [valid_record()[name]] * 4 for name in tables.STRING_COLUMNS},
+            **{name: [0] * 4 for name in tables.INT_COLUMNS},
+            **{name: [0.0] * 4 for name in ("azimuth", "elevation", "inplane_rotation", "distance")},
+            "object": [0, 1, 2, 0],
+            "left": [0.0, 10.0, -1.0, 0.0],
+            "upper": [0.0, 5.0, 0.0, 0.0],
+            "right": [60.0, 61.0, 20.0, 10.0],
+            "lower": [40.0, 20.0, 20.0, 10.0],
+            "im_name": ["a", "a", "a", "b"],
+            "im_path": ["Images/a.jpg", "Images/a.jpg", "Images/a.jpg", "Images/b.jpg"],
+        }
+    )
+    check = tables.check_images(table, tmp_path, "ann.csv")
+    assert check.usable.tolist() == [True, False, False, False]
+    assert check.counts == {"missing_image": 1, "box_outside_image": 2}
+    assert check.problems[0].startswith("ann.csv: image 'a' object 1: box (10, 5, 61, 20) outside image 'Images/a.jpg'")
+    assert (
+        check.problems[2].startswith("ann.csv: image 'b' object 0: image")
+        and "missing or unreadable" in check.problems[2]
+    )
+    assert tables.num_rows(tables.rows_take(table, check.usable)) == 1
+    assert tables.check_images(tables.rows_take(table, check.usable), tmp_path).problems == []

@@ -8,13 +8,15 @@ right, lower) with right/lower exclusive: the crop is ``image[upper:lower, left:
 
 read_table / write_table move tables to and from CSV; table_row makes one row; select applies the
 reference's training and evaluation filters (plus zero-shot / few-shot helpers) and drops the rows training
-cannot use; validate_images checks images and boxes. Which rows are kept where: docs/row_rules.md.
+cannot use; validate_images (whole tables) and check_images (selections) check images and boxes. Which rows
+are kept where: docs/row_rules.md.
 """
 
 import csv
 import io
 import math
 import os
+from typing import NamedTuple
 
 import numpy as np
 
@@ -217,40 +219,64 @@ def from_columns(columns: dict):
     return table
 
 
+def _read_text(path) -> str:
+    """The table file as text (UTF-8, optional byte-order mark); TableError naming the line of a bad byte."""
+    try:
+        with open(path, "rb") as handle:
+            data = handle.read()
+    except OSError as error:
+        raise TableError(f"{path}: cannot open annotation table: {error}") from error
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as error:
+        line_start = data.rfind(b"\n", 0, error.start) + 1
+        line = data.count(b"\n", 0, error.start) + 1
+        raise TableError(
+            f"{path}: line {line}: not UTF-8 text (byte 0x{data[error.start]:02x} at column "
+            f"{error.start - line_start + 1}); save the table as UTF-8"
+        ) from None
+
+
+def _header_positions(header: list, path) -> dict:
+    """{column: index in the header} for COLUMNS; TableError for a missing or repeated column."""
+    missing = [name for name in COLUMNS if name not in header]
+    if missing:
+        raise TableError(f"{path}: line 1 (header): missing columns {missing}")
+    repeated = next((name for name in header if name and header.count(name) > 1), None)
+    if repeated is not None:
+        raise TableError(f"{path}: line 1 (header): column {repeated!r} appears twice")
+    return {name: header.index(name) for name in COLUMNS}
+
+
 def read_table(path, root=None):
     """Read and validate an annotation CSV -> table.
 
-    Checks: every column of COLUMNS present (extra columns, e.g. the reference's pandas index,
-    are ignored); finite angles and boxes, integer flags; im_path relative and not escaping the root
-    with "..". Rows the reference's tables hold are accepted even when training cannot use them
-    (empty boxes, angles outside ANGLE_RANGES: see `row_flags`); `select` drops those. When `root` is given,
-    it must be an existing folder (image contents are checked separately by `validate_images`,
-    which opens the files). Raises TableError naming the file and the row (1-based data row and
-    CSV line number).
+    Checks: UTF-8 text; every column of COLUMNS present once (extra columns, e.g. the reference's pandas
+    index, are ignored); no row longer than the header; finite angles and boxes, integer flags; im_path
+    relative and not escaping the root with "..". Rows the reference's tables hold are accepted even when
+    training cannot use them (empty boxes, angles outside ANGLE_RANGES: see `row_flags`); `select` drops those.
+    When `root` is given, it must be an existing folder (image contents are checked separately by
+    `validate_images` and `check_images`, which open the files). Raises TableError naming the file and the row
+    (1-based data row and CSV line number).
     """
     if root is not None and not os.path.isdir(root):
         raise TableError(f"{path}: dataset root {root!r} is not a folder")
-    try:
-        handle = open(path, newline="", encoding="utf-8-sig")
-    except OSError as error:
-        raise TableError(f"{path}: cannot open annotation table: {error}") from error
-    with handle:
-        reader = csv.reader(handle)
-        header = next(reader, [])
-        missing = [name for name in COLUMNS if name not in header]
-        if missing:
-            raise TableError(f"{path}: line 1 (header): missing columns {missing}")
-        positions = {name: header.index(name) for name in COLUMNS}
-        width = max(positions.values()) + 1
-        rows, lines = [], []
-        for cells in reader:
-            if not cells:
-                continue
-            rows.append(cells)
-            lines.append(reader.line_num)
-            if len(cells) < width:
-                absent = min((p, name) for name, p in positions.items() if p >= len(cells))[1]
-                raise TableError(f"{_where(path, len(rows), reader.line_num)}: missing value for column {absent!r}")
+    reader = csv.reader(io.StringIO(_read_text(path), newline=""))
+    header = next(reader, [])
+    positions = _header_positions(header, path)
+    width = max(positions.values()) + 1
+    rows, lines = [], []
+    for cells in reader:
+        if not cells:
+            continue
+        rows.append(cells)
+        lines.append(reader.line_num)
+        if len(cells) > len(header):
+            where = _where(path, len(rows), reader.line_num)
+            raise TableError(f"{where}: {len(cells)} values, the header has {len(header)} columns")
+        if len(cells) < width:
+            absent = min((p, name) for name, p in positions.items() if p >= len(cells))[1]
+            raise TableError(f"{_where(path, len(rows), reader.line_num)}: missing value for column {absent!r}")
     texts = {name: [cells[p] for cells in rows] for name, p in positions.items()}
     return parse_columns(texts, path, lines)
 
@@ -515,29 +541,58 @@ def image_size(path):
     return None if image is None else image.shape[:2]
 
 
-def validate_images(table, root, path="<table>"):
-    """Problems with the images of `table` under `root`: list of messages, empty when all is well.
+IMAGE_REASONS = ("missing_image", "box_outside_image")
 
-    Reports rows whose image is missing or unreadable and rows whose box is not inside the image
-    (left, upper >= 0; right <= width; lower <= height). Reads only image headers; each image once.
-    Messages name `path` and the row (1-based data row, CSV line = row + 1).
-    """
-    problems = []
-    sizes = {}
+
+class ImageCheck(NamedTuple):
+    """Result of `check_images`: usable (N,) bool mask, problems (one message per bad row, in row order) and
+    counts {reason of IMAGE_REASONS: bad rows}."""
+
+    usable: np.ndarray
+    problems: list
+    counts: dict
+
+
+def _image_problems(table, root, where):
+    """[(row index, reason, message)] for rows whose image is missing or unreadable or whose box is not inside
+    it (left, upper >= 0; right <= width; lower <= height). Reads only image headers, each image once.
+    where(index) -> the text that starts a row's message."""
+    problems, sizes = [], {}
     boxes = boxes_of(table)
     for index, im_path in enumerate(table["im_path"].tolist()):
         if im_path not in sizes:
             sizes[im_path] = image_size(os.path.join(root, im_path))
         size = sizes[im_path]
-        where = _where(path, index + 1)
         if size is None:
-            problems.append(f"{where}: image {os.path.join(root, im_path)!r} is missing or unreadable")
+            message = f"{where(index)}: image {os.path.join(root, im_path)!r} is missing or unreadable"
+            problems.append((index, "missing_image", message))
             continue
         height, width = size
         left, upper, right, lower = boxes[index]
         if left < 0 or upper < 0 or right > width or lower > height:
-            problems.append(
-                f"{where}: box ({left:g}, {upper:g}, {right:g}, {lower:g}) outside image {im_path!r} "
+            message = (
+                f"{where(index)}: box ({left:g}, {upper:g}, {right:g}, {lower:g}) outside image {im_path!r} "
                 f"of width {width} and height {height}"
             )
+            problems.append((index, "box_outside_image", message))
     return problems
+
+
+def validate_images(table, root, path="<table>"):
+    """Problems with the images of `table` (a whole table file) under `root`: list of messages, empty when all
+    is well. See `_image_problems`. Messages name `path` and the row (1-based data row, CSV line = row + 1)."""
+    return [message for _, _, message in _image_problems(table, root, lambda index: _where(path, index + 1))]
+
+
+def check_images(table, root, path="<table>") -> ImageCheck:
+    """Which rows of `table` (any selection of a table file) have a readable image with the box inside it.
+
+    Like `validate_images`, but rows are named by image and object ("PATH: image 'NAME' object K"), since a
+    selection's row numbers are not the file's; the caller decides whether to drop the bad rows (see ImageCheck).
+    """
+    names, objects = table["im_name"].tolist(), table["object"].tolist()
+    found = _image_problems(table, root, lambda index: f"{path}: image {names[index]!r} object {objects[index]}")
+    usable = np.ones(num_rows(table), dtype=bool)
+    usable[[index for index, _, _ in found]] = False
+    counts = {reason: sum(1 for _, r, _ in found if r == reason) for reason in IMAGE_REASONS}
+    return ImageCheck(usable, [message for _, _, message in found], counts)
