@@ -107,7 +107,9 @@ def tree_mismatch(have: dict, want: dict, exact_dtype: bool = True) -> str | Non
     """
     missing, unexpected = sorted(set(want) - set(have)), sorted(set(have) - set(want))
     if missing or unexpected:
-        return f"missing {missing[:5]}, unexpected {unexpected[:5]}"
+        found = (("missing", missing), ("unexpected", unexpected))
+        return ", ".join(f"{label} {names[:5]}" + (f" (+{len(names) - 5} more)" if len(names) > 5 else "")
+                         for label, names in found if names)  # fmt: skip
     for key, ref in want.items():
         value = have[key]
         have_dtype, want_dtype = np.dtype(value.dtype), np.dtype(ref.dtype)
@@ -150,8 +152,10 @@ def read_metadata(path) -> dict:
 def load(path):
     """Read a weights file written by save (or by `python -m convert`). Returns (params, state) of jnp arrays.
 
-    Checked before anything runs: top-level keys, finite floats, dtypes, the stored architecture against the
-    encoder's, and every part present (encoder, head) key by key and shape by shape against that architecture.
+    Checked before anything runs, each error naming the file and the first bad entry: top-level keys; the parts
+    (encoder and/or head, state only for parts with params); every entry of each part, key by key, shape by shape
+    and float or integer as the model's (encoder: the architecture its keys show, which must be the stored one;
+    head alone: the width of its first layer); finite floats. Floats are cast to the model's float32.
     """
     from safetensors.numpy import load_file
 
@@ -159,29 +163,43 @@ def load(path):
         flat = load_file(str(path))
     except Exception as err:  # safetensors raises several types for bad headers
         raise ValueError(f"{path}: not a readable safetensors weights file ({err})") from err
-    for key, value in flat.items():
-        if np.issubdtype(value.dtype, np.floating) and not np.isfinite(value).all():
-            raise ValueError(f"{path}: {key} holds non-finite values (NaN or infinity)")
     tree = unflatten(flat)
     unknown = sorted(set(tree) - {"params", "state"})
     if unknown or "params" not in tree:
         raise ValueError(f"{path}: expected top-level keys 'params' and 'state', found {sorted(tree)}")
     params, state = tree["params"], tree.get("state", {})
+    for name, parts in (("params", params), ("state", state)):
+        stray = sorted(set(parts) - {"encoder", "head"} if name == "params" else set(parts) - set(params))
+        if stray:
+            raise ValueError(f"{path}: unexpected part {name}.{stray[0]} (expected encoder and/or head, with params)")
+    want = _expected(path, params, read_metadata(path).get("arch"))
+    have = {"params": params, "state": {part: state.get(part, {}) for part in params}}
+    check_tree(flatten(have), flatten(want), str(path), exact_dtype=False)
+    for key, value in flatten(have).items():
+        if np.issubdtype(value.dtype, np.floating) and not np.isfinite(value).all():
+            raise ValueError(f"{path}: {key} holds non-finite values (NaN or infinity)")
+    as_model = lambda value, ref: jnp.asarray(value, dtype=ref.dtype)
+    return jax.tree.map(as_model, have["params"], want["params"]), jax.tree.map(as_model, have["state"], want["state"])
+
+
+def _expected(path, params, stored_arch) -> dict:
+    """{"params": …, "state": …} shape/dtype structs of the parts present in `params`."""
     if "encoder" in params:
-        _check_against_arch(path, params, state, read_metadata(path).get("arch"))
-    return jax.tree.map(jnp.asarray, params), jax.tree.map(jnp.asarray, state)
-
-
-def _check_against_arch(path, params, state, stored_arch) -> None:
-    try:
-        arch = encoder_arch(params["encoder"])
-    except ValueError:
-        raise ValueError(f"{path}: the encoder weights are of no known architecture ({', '.join(BACKBONES)})") from None
-    if stored_arch and stored_arch != arch:
-        raise ValueError(f"{path}: metadata says arch {stored_arch!r} but the encoder weights are {arch}")
-    want_params, want_state = template(arch)
-    for part in params:
-        if part not in want_params:
-            raise ValueError(f"{path}: unexpected part params.{part} (expected encoder and/or head)")
-        for name, have, want in (("params", params, want_params), ("state", state, want_state)):
-            check_tree(flatten({name: have.get(part, {})}), flatten({name: want[part]}), str(path), exact_dtype=False)
+        try:
+            arch = encoder_arch(params["encoder"])
+        except ValueError:
+            known = ", ".join(BACKBONES)
+            raise ValueError(f"{path}: the encoder weights are of no known architecture ({known})") from None
+        if stored_arch and stored_arch != arch:
+            raise ValueError(f"{path}: metadata says arch {stored_arch!r} but the encoder weights are {arch}")
+        want_params, want_state = template(arch)
+    else:
+        first = params["head"].get("compress", {}).get("0", {}).get("weight")
+        if first is None or np.ndim(first) != 2:
+            raise ValueError(f"{path}: params.head.compress.0.weight missing or not a matrix")
+        head_params, head_state = jax.eval_shape(lambda: head.init(jax.random.key(0), int(np.shape(first)[0])))
+        want_params, want_state = {"head": head_params}, {"head": head_state}
+    return {
+        "params": {part: want_params[part] for part in params},
+        "state": {part: want_state[part] for part in params},
+    }

@@ -149,3 +149,63 @@ def test_load_rejects_a_non_weights_file(tmp_path):
     bad.write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00not json")
     with pytest.raises(ValueError, match="bad.safetensors"):
         model.load(bad)
+
+
+def _weights_file(path, flat, metadata=None):
+    from safetensors.numpy import save_file
+
+    save_file({k: np.asarray(v) for k, v in flat.items()}, str(path), metadata=metadata)
+    return path
+
+
+@pytest.fixture(scope="module")
+def resnet18_flat():
+    params, state = model.init(jax.random.key(0), "resnet18")
+    return {k: np.asarray(v) for k, v in model.flatten({"params": params, "state": state}).items()}
+
+
+def _changed(flat, key, value=None, *, drop=False, head_only=False):
+    out = {k: v for k, v in flat.items() if not head_only or ".head." in k}
+    if drop:
+        del out[key]
+    elif value is not None:
+        out[key] = value
+    return out
+
+
+BAD_WEIGHTS = [
+    # (name, change(flat) -> flat, message)
+    ("missing", lambda f: _changed(f, "params.encoder.layer1.0.conv1.weight", drop=True),
+     r"missing \['params.encoder.layer1.0.conv1.weight'\]$"),
+    ("shape", lambda f: _changed(f, "params.head.fc_cls_azi.weight", np.zeros((3, 3), np.float32)),
+     r"params.head.fc_cls_azi.weight is float32\[3, 3\], expected float32\[200, 24\]"),
+    ("int32", lambda f: _changed(f, "params.encoder.conv1.weight", f["params.encoder.conv1.weight"].astype(np.int32)),
+     r"params.encoder.conv1.weight is int32\[7, 7, 3, 64\], expected float32"),
+    ("nan", lambda f: _changed(f, "state.head.compress.1.running_var", np.full(800, np.nan, np.float32)),
+     r"state.head.compress.1.running_var holds non-finite values"),
+    ("head-only shape", lambda f: _changed(f, "params.head.fc_reg_ele.bias", np.zeros(3, np.float32), head_only=True),
+     r"params.head.fc_reg_ele.bias is float32\[3\], expected float32\[12\]"),
+    ("head-only int", lambda f: _changed(f, "params.head.compress.3.bias", np.zeros(400, np.int64), head_only=True),
+     r"params.head.compress.3.bias is int64\[400\], expected float32\[400\]"),
+    ("stray state part", lambda f: _changed(f, "state.extra.x", np.zeros(3, np.float32)),
+     r"unexpected part state.extra"),
+    ("state of a part without params", lambda f: _changed(f, "state.encoder.bn1.running_mean", head_only=True)
+     | {"state.encoder.bn1.running_mean": np.zeros(64, np.float32)}, r"unexpected part state.encoder"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("name", "change", "message"), BAD_WEIGHTS, ids=[b[0] for b in BAD_WEIGHTS])
+def test_load_checks_keys_shapes_dtypes_and_finiteness_naming_the_first_bad_key(
+    tmp_path, resnet18_flat, name, change, message
+):
+    path = _weights_file(tmp_path / "w.safetensors", change(resnet18_flat))
+    with pytest.raises(ValueError, match=message) as info:
+        model.load(path)
+    assert str(info.value).startswith(f"{path}: ") and "\n" not in str(info.value)
+
+
+def test_load_casts_other_float_widths_to_float32(tmp_path, resnet18_flat):
+    half = {k: v.astype(np.float16) if v.dtype == np.float32 else v for k, v in resnet18_flat.items()}
+    params, state = model.load(_weights_file(tmp_path / "half.safetensors", half))
+    dtypes = {v.dtype for v in model.flatten({"p": params, "s": state}).values()}
+    assert dtypes == {np.dtype("float32"), np.dtype("int32")}
