@@ -1,0 +1,318 @@
+"""pcjax.mcap_io: recordings written with the official writers (mcap, mcap-ros2-support, mcap-protobuf-support with
+the Foxglove protobuf schemas) in every supported encoding, processed, and read back with the official readers."""
+
+import base64
+import json
+
+import cv2
+import jax
+import numpy as np
+import pytest
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
+from mcap.reader import make_reader
+from mcap.writer import Writer
+from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
+from mcap_protobuf.schema import register_schema
+from mcap_ros2.writer import Writer as Ros2Writer
+from scipy.spatial.transform import Rotation
+
+from pcjax import evaluation, inference, mcap_io, model
+from pcjax.geometry import euler_to_matrix
+
+T0 = 1_700_000_000 * 10**9  # ns
+FRAME_NS = 100_000_000  # 10 frames/s
+IMAGE_TOPIC = "/camera/image"
+BOXES_TOPIC = "/detections"
+ANGLES = ("azimuth", "elevation", "inplane_rotation")
+
+ROS_HEADER = """
+================================================================================
+MSG: std_msgs/Header
+builtin_interfaces/Time stamp
+string frame_id
+"""
+ROS_IMAGE = "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\nuint8 is_bigendian\nuint32 step\n"
+ROS_IMAGE += "uint8[] data\n"
+ROS_COMPRESSED = "std_msgs/Header header\nstring format\nuint8[] data\n"
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    """(path, params, state) of a random ResNet-18 with random batch-norm statistics, saved with image_size 32."""
+    params, state = model.init(jax.random.key(3), "resnet18")
+    rng = np.random.default_rng(0)
+    state = jax.tree.map(lambda x: np.abs(rng.normal(1.0, 0.3, np.shape(x))).astype(np.asarray(x).dtype), state)
+    path = tmp_path_factory.mktemp("weights") / "tiny.safetensors"
+    model.save(path, params, state, metadata={"image_size": "32", "source": "random"})
+    params, state, info = evaluation.load_weights(str(path))
+    assert info["image_size"] == 32
+    return str(path), params, state
+
+
+def known_image(k: int, height: int = 48, width: int = 64) -> np.ndarray:
+    """(H, W, 3) uint8 RGB, different for every k: a colour gradient and a bright rectangle."""
+    y, x = np.mgrid[:height, :width]
+    image = np.stack([(x * 4 + 20 * k) % 256, (y * 5) % 256, (x + y + 40 * k) % 256], -1).astype(np.uint8)
+    image[5 + k % 7 : 25 + k % 7, 10 : 30 + 2 * k % 20] = (250, 250, 40)
+    return image
+
+
+def png(image_rgb) -> bytes:
+    ok, data = cv2.imencode(".png", cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR))
+    assert ok
+    return data.tobytes()
+
+
+def stamp(k: int) -> int:
+    return T0 + k * FRAME_NS
+
+
+def foxglove_image(k: int, image=None) -> CompressedImage:
+    message = CompressedImage(frame_id="camera", data=png(known_image(k) if image is None else image), format="png")
+    message.timestamp.FromNanoseconds(stamp(k))
+    return message
+
+
+def image_messages(frames: int) -> list:
+    """(log time, "image", foxglove.CompressedImage protobuf bytes) of PNG frames at 10 frames/s."""
+    return [(stamp(k), "image", foxglove_image(k).SerializeToString()) for k in range(frames)]
+
+
+def boxes_channel(writer, kind: str):
+    """Channel id of BOXES_TOPIC: JSON detections, or foxglove.ImageAnnotations in protobuf or JSON."""
+    if kind == "detections":
+        schema = writer.register_schema(
+            "pcjax.Detections", "jsonschema", json.dumps(mcap_io.DETECTIONS_SCHEMA).encode()
+        )
+        return writer.register_channel(BOXES_TOPIC, "json", schema)
+    if kind == "annotations-json":
+        schema = writer.register_schema("foxglove.ImageAnnotations", "jsonschema", b'{"type": "object"}')
+        return writer.register_channel(BOXES_TOPIC, "json", schema)
+    return writer.register_channel(BOXES_TOPIC, "protobuf", register_schema(writer, ImageAnnotations))
+
+
+def write_foxglove_protobuf(path, messages, boxes_kind=None, **writer_options):
+    """messages: (log time, "image" or "boxes", data), written in log-time order; images on IMAGE_TOPIC as
+    foxglove.CompressedImage (protobuf, publish time 1 µs before the log time), boxes as boxes_kind."""
+    with open(path, "wb") as f:
+        writer = Writer(f, **writer_options)
+        writer.start()
+        channels = {"image": writer.register_channel(IMAGE_TOPIC, "protobuf", register_schema(writer, CompressedImage))}
+        if boxes_kind is not None:
+            channels["boxes"] = boxes_channel(writer, boxes_kind)
+        for t, what, data in sorted(messages, key=lambda m: m[0]):
+            writer.add_message(channels[what], log_time=t, publish_time=t - 1000, data=data)
+        writer.finish()
+
+
+def write_foxglove_json(path, frames: int):
+    with open(path, "wb") as f:
+        writer = Writer(f)
+        writer.start()
+        schema = writer.register_schema("foxglove.CompressedImage", "jsonschema", b'{"type": "object"}')
+        channel = writer.register_channel(IMAGE_TOPIC, "json", schema)
+        for k in range(frames):
+            t = stamp(k)
+            message = {"timestamp": {"sec": t // 10**9, "nsec": t % 10**9}, "frame_id": "camera", "format": "png",
+                       "data": base64.b64encode(png(known_image(k))).decode()}  # fmt: skip
+            writer.add_message(channel, log_time=t, publish_time=t - 1000, data=json.dumps(message).encode())
+        writer.finish()
+
+
+def ros_header(k: int) -> dict:
+    t = stamp(k)
+    return {"stamp": {"sec": t // 10**9, "nanosec": t % 10**9}, "frame_id": "camera"}
+
+
+def raw_ros_image(k: int, encoding: str) -> dict:
+    image = known_image(k)
+    pixels = {"rgb8": image, "bgr8": image[..., ::-1], "mono8": image[..., :1]}[encoding]
+    height, width, channels = pixels.shape
+    step = width * channels + 3  # padded rows
+    rows = np.zeros((height, step), np.uint8)
+    rows[:, : width * channels] = pixels.reshape(height, -1)
+    return {"header": ros_header(k), "height": height, "width": width, "encoding": encoding, "is_bigendian": 0,
+            "step": step, "data": rows.tobytes()}  # fmt: skip
+
+
+def write_ros2(path, frames: int, kind: str):
+    with open(path, "wb") as f:
+        writer = Ros2Writer(f)
+        if kind == "compressed":
+            schema = writer.register_msgdef("sensor_msgs/msg/CompressedImage", ROS_COMPRESSED + ROS_HEADER)
+        else:
+            schema = writer.register_msgdef("sensor_msgs/msg/Image", ROS_IMAGE + ROS_HEADER)
+        for k in range(frames):
+            if kind == "compressed":
+                message = {"header": ros_header(k), "format": "png", "data": png(known_image(k))}
+            else:
+                message = raw_ros_image(k, kind)
+            writer.write_message(IMAGE_TOPIC, schema, message, log_time=stamp(k), publish_time=stamp(k) - 1000)
+        writer.finish()
+
+
+def expected_image(k: int, kind: str) -> np.ndarray:
+    return known_image(k)[..., :1].repeat(3, -1) if kind == "mono8" else known_image(k)
+
+
+def read_output(path):
+    """(messages {topic: [(schema name, message, decoded)]}, metadata {name: dict}, summary) via the official
+    readers."""
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[ProtobufDecoderFactory()])
+        summary = reader.get_summary()
+        messages = {}
+        for schema, channel, message in reader.iter_messages(log_time_order=True):
+            if channel.message_encoding == "json":
+                decoded = json.loads(message.data)
+            else:
+                decoded = CompressedImage.FromString(message.data)
+            messages.setdefault(channel.topic, []).append((schema.name, message, decoded))
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+    return messages, metadata, summary
+
+
+def run(weights, source, out, **kwargs):
+    path, params, state = weights
+    kwargs.setdefault("image_topics", [IMAGE_TOPIC])
+    return mcap_io.annotate_recording(params, state, str(source), str(out), image_size=32, batch_size=4, **kwargs)
+
+
+def assert_angles_of(weights, viewpoints, image, boxes=None):
+    """The output objects hold predict_objects' angles, confidences and a quaternion of the same rotation."""
+    _, params, state = weights
+    want = inference.predict_objects(params, state, image, boxes, image_size=32)
+    objects = viewpoints["objects"]
+    assert len(objects) == len(want["boxes"])
+    got = np.array([[o[name] for name in ANGLES] for o in objects]).reshape(-1, 3)
+    np.testing.assert_allclose(got, want["angles"], atol=1e-3)
+    confidence = np.array([[o["confidence"][name] for name in ANGLES] for o in objects]).reshape(-1, 3)
+    np.testing.assert_allclose(confidence, want["confidence"], rtol=1e-4)
+    for o, box in zip(objects, want["boxes"], strict=True):
+        assert [o["box"][k] for k in ("x", "y", "width", "height")] == [
+            box[0],
+            box[1],
+            box[2] - box[0],
+            box[3] - box[1],
+        ]
+        quaternion = [o["orientation"][k] for k in "xyzw"]
+        rotation = np.asarray(euler_to_matrix([o[name] for name in ANGLES]))
+        np.testing.assert_allclose(Rotation.from_quat(quaternion).as_matrix(), rotation, atol=1e-5)
+
+
+@pytest.mark.parametrize("kind", ["foxglove-protobuf", "foxglove-json", "compressed", "rgb8", "bgr8", "mono8"])
+def test_each_encoding_gives_the_predictions_of_its_frames(weights, tmp_path, kind):
+    source, out, frames = tmp_path / "in.mcap", tmp_path / "out.mcap", 3
+    if kind == "foxglove-protobuf":
+        write_foxglove_protobuf(source, image_messages(frames))
+    elif kind == "foxglove-json":
+        write_foxglove_json(source, frames)
+    else:
+        write_ros2(source, frames, kind)
+    report = run(weights, source, out, metadata={"pcjax.command": {"argv": "test"}})
+    assert (report.frames, report.objects, report.exit_code) == (frames, frames, mcap_io.EXIT_OK)
+    messages, metadata, summary = read_output(out)
+    viewpoints, annotated = messages[mcap_io.VIEWPOINTS_TOPIC], messages[mcap_io.annotated_topic(IMAGE_TOPIC)]
+    assert len(viewpoints) == len(annotated) == frames
+    assert {s.name for s in summary.schemas.values()} == {"pcjax.ObjectViewpoints", "foxglove.CompressedImage"}
+    assert summary.statistics.message_count == 2 * frames and summary.chunk_indexes
+    assert set(metadata) == {"pcjax.command", "pcjax.run", "pcjax.skipped"}
+    assert metadata["pcjax.skipped"] == {"total": "0"} and metadata["pcjax.run"]["frames"] == str(frames)
+    for k, ((schema, message, decoded), (_, image_message, image)) in enumerate(
+        zip(viewpoints, annotated, strict=True)
+    ):
+        assert schema == "pcjax.ObjectViewpoints"
+        assert message.log_time == image_message.log_time == stamp(k)
+        assert message.publish_time == stamp(k) - 1000
+        assert decoded["log_time"] == {"sec": stamp(k) // 10**9, "nsec": stamp(k) % 10**9}
+        assert decoded["timestamp"] == decoded["log_time"] and decoded["frame_id"] == "camera"
+        assert decoded["topic"] == IMAGE_TOPIC
+        assert image.format == "jpeg" and image.timestamp.ToNanoseconds() == stamp(k)
+        assert cv2.imdecode(np.frombuffer(image.data, np.uint8), cv2.IMREAD_COLOR).shape == (48, 64, 3)
+        assert_angles_of(weights, decoded, expected_image(k, kind))
+
+
+# Boxes per frame (x, y, width, height), when (ms after the frame) they are logged, and their stamp: "exact" (the
+# frame's), None (none: the log time counts) or an offset in ms. Frame 2 has none; frame 4's are 70 ms off.
+BOXES = {
+    0: ([[2, 3, 28, 37], [20, 10, 40, 35]], 5, "exact"),
+    1: ([[10, 8, 30, 30]], 30, None),  # late, matched within the skew
+    3: ([[0, 0, 64, 48]], 250, "exact"),  # logged after the next frame, matched exactly
+    4: ([[5, 5, 20, 20]], 5, 70),  # beyond --max-skew-ms 50
+}
+OBJECTS_PER_FRAME = [2, 1, 0, 1, 0]
+
+
+def boxes_stamp(k: int, when):
+    return stamp(k) if when == "exact" else None if when is None else stamp(k) + when * 10**6
+
+
+def detections_json(k: int) -> bytes:
+    boxes, _, when = BOXES[k]
+    message = {"frame_id": "camera", "detections": [{"bbox": b, "score": 0.5 + 0.1 * j, "label": f"thing{j}"}
+                                                    for j, b in enumerate(boxes)]}  # fmt: skip
+    if (t := boxes_stamp(k, when)) is not None:
+        message["timestamp"] = {"sec": t // 10**9, "nsec": t % 10**9}
+    return json.dumps(message).encode()
+
+
+def rectangle_points(x, y, w, h, polygon: bool):
+    """A box as foxglove points: a 4-point LINE_LOOP, or a 5-point polygon (a point in the middle of the top)."""
+    corners = [(x, y), (x + w, y), (x + w, y + h), (x, y + h)]
+    return corners + [(x + w / 2, y)] if polygon else corners
+
+
+def annotations(k: int) -> ImageAnnotations:
+    boxes, _, when = BOXES[k]
+    message = ImageAnnotations()
+    for j, (x, y, w, h) in enumerate(boxes):
+        points = PointsAnnotation(type=PointsAnnotation.LINE_LOOP, thickness=1)
+        for px, py in rectangle_points(x, y, w, h, polygon=j == 1):
+            points.points.add(x=px, y=py)
+        if (t := boxes_stamp(k, when)) is not None:
+            points.timestamp.FromNanoseconds(t)
+        message.points.append(points)
+    return message
+
+
+def annotations_json(k: int) -> bytes:
+    boxes, _, when = BOXES[k]
+    t = boxes_stamp(k, when)
+    time = {} if t is None else {"timestamp": {"sec": t // 10**9, "nsec": t % 10**9}}
+    points = [{**time, "type": 2, "points": [{"x": px, "y": py} for px, py in rectangle_points(*b, polygon=j == 1)]}
+              for j, b in enumerate(boxes)]  # fmt: skip
+    return json.dumps({"circles": [], "points": points, "texts": []}).encode()
+
+
+def boxes_messages(kind: str) -> list:
+    """(log time, "boxes", data) of BOXES in the encoding of `kind`."""
+    encode = {"detections": detections_json, "annotations-json": annotations_json,
+              "annotations-protobuf": lambda k: annotations(k).SerializeToString()}[kind]  # fmt: skip
+    return [(stamp(k) + logged_after_ms * 10**6, "boxes", encode(k)) for k, (_, logged_after_ms, _) in BOXES.items()]
+
+
+@pytest.mark.parametrize("kind", ["detections", "annotations-protobuf", "annotations-json"])
+def test_boxes_are_matched_to_frames_by_timestamp(weights, tmp_path, kind):
+    source, out = tmp_path / "in.mcap", tmp_path / "out.mcap"
+    write_foxglove_protobuf(source, image_messages(5) + boxes_messages(kind), boxes_kind=kind)
+    report = run(weights, source, out, boxes_topic=BOXES_TOPIC, max_skew_ms=50)
+    assert report.exit_code == mcap_io.EXIT_OK and report.unmatched_detections == 1
+    messages, metadata, _ = read_output(out)
+    viewpoints = [decoded for _, _, decoded in messages[mcap_io.VIEWPOINTS_TOPIC]]
+    assert [len(v["objects"]) for v in viewpoints] == OBJECTS_PER_FRAME
+    for k, found in enumerate(viewpoints):
+        boxes = [_xywh_box(*b) for b in BOXES[k][0]] if OBJECTS_PER_FRAME[k] else np.zeros((0, 4))
+        assert_angles_of(weights, found, known_image(k), boxes)
+        if kind == "detections":
+            assert [(o["score"], o["label"]) for o in found["objects"]] == [
+                (0.5 + 0.1 * j, f"thing{j}") for j in range(len(boxes))
+            ]
+        else:
+            assert all("score" not in o and "label" not in o for o in found["objects"])
+    assert metadata["pcjax.run"]["unmatched_detections"] == "1"
+
+
+def _xywh_box(x, y, w, h):
+    return [x, y, x + w, y + h]
