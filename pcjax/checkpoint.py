@@ -16,7 +16,7 @@ import shutil
 import jax
 import numpy as np
 
-from pcjax.files import atomic_folder, write_synced
+from pcjax.files import atomic_folder, space_reported, write_synced
 from pcjax.model import check_tree, flatten, unflatten
 
 ARRAYS = "arrays.safetensors"
@@ -75,9 +75,11 @@ def save(out_dir, *, params, state, opt_state, meta: dict, keep: int = 2) -> str
     final = os.path.join(root, f"step-{step:09d}")
     tensors = {k: np.asarray(v) for k, v in flatten({"params": params, "state": state}).items()}
     tensors.update(flatten_opt_state(opt_state))
-    with atomic_folder(final) as tmp:
-        write_synced(os.path.join(tmp, ARRAYS), save_tensors(tensors, metadata={"format": "pcjax-train-checkpoint-v1"}))
-        write_synced(os.path.join(tmp, META), json.dumps(meta, indent=1, sort_keys=True).encode())
+    arrays = save_tensors(tensors, metadata={"format": "pcjax-train-checkpoint-v1"})
+    meta_text = json.dumps(meta, indent=1, sort_keys=True).encode()
+    with space_reported(final, len(arrays) + len(meta_text)), atomic_folder(final) as tmp:
+        write_synced(os.path.join(tmp, ARRAYS), arrays)
+        write_synced(os.path.join(tmp, META), meta_text)
     older = [path for path in list_checkpoints(out_dir) if path != final]
     for old in older[: max(len(older) - (keep - 1), 0)]:
         _remove(old)
@@ -95,12 +97,12 @@ def _remove(folder: str) -> None:
 
 
 def list_checkpoints(out_dir) -> list:
-    """Complete checkpoint folders under out_dir, oldest first."""
+    """Complete checkpoint folders (both files present) under out_dir, oldest first."""
     root = checkpoint_dir(out_dir)
     if not os.path.isdir(root):
         return []
-    names = sorted(n for n in os.listdir(root) if _NAME.match(n) and os.path.isfile(os.path.join(root, n, META)))
-    return [os.path.join(root, n) for n in names]
+    complete = lambda name: all(os.path.isfile(os.path.join(root, name, file)) for file in (ARRAYS, META))
+    return [os.path.join(root, n) for n in sorted(os.listdir(root)) if _NAME.match(n) and complete(n)]
 
 
 def latest(out_dir) -> str | None:
@@ -110,13 +112,17 @@ def latest(out_dir) -> str | None:
 
 
 def read_meta(path) -> dict:
-    """meta.json of a checkpoint folder."""
+    """meta.json of a checkpoint folder: a dict with a non-negative integer "step". ValueError naming the file."""
     file = os.path.join(str(path), META)
     try:
-        with open(file) as f:
-            return json.load(f)
-    except (OSError, json.JSONDecodeError) as err:
+        with open(file, encoding="utf-8") as f:
+            meta = json.load(f)
+    except (OSError, ValueError) as err:  # UnicodeDecodeError and JSONDecodeError are ValueErrors
         raise ValueError(f"{file}: unreadable checkpoint metadata ({err})") from err
+    step = meta.get("step") if isinstance(meta, dict) else None
+    if type(step) is not int or step < 0:
+        raise ValueError(f"{file}: not checkpoint metadata (expected a JSON object with a non-negative integer 'step')")
+    return meta
 
 
 def _match_template(flat: dict, template, prefix: str, source: str):

@@ -1,13 +1,62 @@
 """Atomic writes of files and folders: readers never see half of one, and a failed write leaves the old one in place.
 
 Both go the same way: write into a temporary sibling (hidden, `.tmp-` prefix), fsync, then rename over the target.
+A write that fails for lack of space raises NoSpaceError naming the file, the bytes needed and the bytes free.
 """
 
 import contextlib
+import errno
 import io
 import os
 import shutil
 import tempfile
+
+_NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
+
+
+def format_bytes(n: int) -> str:
+    """Bytes -> "812 B", "3.4 kB", "135.2 MB", "1.1 GB" (powers of 1000)."""
+    for unit, scale in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n >= scale:
+            return f"{n / scale:.1f} {unit}"
+    return f"{n} B"
+
+
+class NoSpaceError(OSError):
+    """A write failed for lack of space (ENOSPC, or a quota); the message names the file and the sizes."""
+
+    def __init__(self, path, needed: int, free: int):
+        message = f"{path}: no space left on device (writing {format_bytes(needed)}, {format_bytes(free)} free)"
+        super().__init__(errno.ENOSPC, message)
+        self.path, self.needed, self.free = str(path), needed, free
+
+    def __str__(self):
+        return self.strerror
+
+
+def _free_bytes(path) -> int:
+    folder = os.path.dirname(os.path.abspath(path))
+    while not os.path.isdir(folder):
+        folder = os.path.dirname(folder)
+    return shutil.disk_usage(folder).free
+
+
+@contextlib.contextmanager
+def space_reported(path, needed: int):
+    """Turn an out-of-space OSError inside the block into NoSpaceError(path, needed, bytes free afterwards)."""
+    try:
+        yield
+    except OSError as error:
+        if error.errno not in _NO_SPACE:
+            raise
+        raise NoSpaceError(path, needed, _free_bytes(path)) from None
+
+
+def write_all(fd: int, data: bytes) -> None:
+    """os.write until every byte of data is written (a short write is retried from where it stopped)."""
+    view = memoryview(data)
+    while view:
+        view = view[os.write(fd, view) :]
 
 
 def _umask() -> int:
@@ -24,30 +73,35 @@ def _default_file_mode() -> int:
 def atomic_write_bytes(path, data: bytes) -> None:
     """Write bytes to path via a temporary file in the same folder and a rename: readers never see half a file.
 
-    The file gets the usual mode of a new file (not mkstemp's private 0o600).
+    The file gets the usual mode of a new file (not mkstemp's private 0o600). Raises NoSpaceError on a full disk.
     """
     folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
-    try:
-        os.fchmod(fd, _default_file_mode())
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with space_reported(path, len(data)):
+        os.makedirs(folder, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
+        try:
+            try:
+                os.fchmod(fd, _default_file_mode())
+                write_all(fd, data)
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
 
 
 def write_synced(path, data: bytes) -> None:
-    """Write bytes to a new file and fsync it (for files inside an `atomic_folder`)."""
-    with open(path, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
+    """Write bytes to a new file and fsync it (for files inside an `atomic_folder`). NoSpaceError on a full disk."""
+    with space_reported(path, len(data)):
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
+        try:
+            write_all(fd, data)
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
 
 @contextlib.contextmanager

@@ -123,3 +123,57 @@ def test_mismatched_optimiser_and_corrupt_files_raise_clear_errors(tmp_path):
         f.write("{broken")
     with pytest.raises(ValueError, match="meta.json: unreadable checkpoint metadata"):
         checkpoint.read_meta(path)
+
+
+def _saved(tmp_path, step=1):
+    params, state = random_trees(np.random.default_rng(4))
+    optimizer = ts.make_optimizer(lr=1e-3, lr_feat=1e-3, decay_step=2)
+    return checkpoint.save(tmp_path, params=params, state=state, opt_state=optimizer.init(params), meta={"step": step})
+
+
+def test_a_folder_without_arrays_is_not_a_checkpoint(tmp_path):
+    _saved(tmp_path, step=3)
+    half_deleted = _saved(tmp_path, step=6)
+    os.unlink(os.path.join(half_deleted, checkpoint.ARRAYS))  # meta.json left, arrays gone
+    assert checkpoint.latest(tmp_path).endswith("step-000000003")
+
+
+@pytest.mark.parametrize("text", ["[1, 2]", '{"epoch": 1}', '{"step": "7"}', '{"step": -1}', '{"step": true}'])
+def test_malformed_metadata_is_a_one_line_error_naming_the_file(tmp_path, text):
+    path = _saved(tmp_path)
+    with open(os.path.join(path, checkpoint.META), "w") as f:
+        f.write(text)
+    with pytest.raises(ValueError, match=r"meta.json: not checkpoint metadata \(expected a JSON object with a non-"):
+        checkpoint.read_meta(path)
+
+
+def test_the_checkpoint_just_written_is_kept_even_beside_newer_ones(tmp_path):
+    for step in (6, 9):
+        _saved(tmp_path, step)
+    assert os.path.isdir(_saved(tmp_path, step=3))
+
+
+def test_checkpoint_folders_and_files_get_the_usual_modes(tmp_path):
+    umask = os.umask(0o022)
+    try:
+        path = _saved(tmp_path)
+    finally:
+        os.umask(umask)
+    assert os.stat(path).st_mode & 0o777 == 0o755
+    assert {os.stat(os.path.join(path, name)).st_mode & 0o777 for name in os.listdir(path)} == {0o644}
+
+
+def test_a_full_disk_names_the_checkpoint_and_the_space_it_needs(tmp_path, monkeypatch):
+    import errno
+
+    def full(fd, data):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    kept = _saved(tmp_path, step=3)
+    monkeypatch.setattr(os, "write", full)
+    with pytest.raises(
+        OSError, match=r"step-000000004: no space left on device \(writing [\d.]+ kB, [\d.]+ [kMGT]?B free\)"
+    ):
+        _saved(tmp_path, step=4)
+    monkeypatch.undo()
+    assert checkpoint.latest(tmp_path) == kept and os.listdir(checkpoint.checkpoint_dir(tmp_path)) == ["step-000000003"]
