@@ -34,7 +34,8 @@ class NoSpaceError(OSError):
         return self.strerror
 
 
-def _free_bytes(path) -> int:
+def free_bytes(path) -> int:
+    """Bytes free to this process on the file system holding path (or its nearest existing folder)."""
     folder = os.path.dirname(os.path.abspath(path))
     while not os.path.isdir(folder):
         folder = os.path.dirname(folder)
@@ -49,7 +50,7 @@ def space_reported(path, needed: int):
     except OSError as error:
         if error.errno not in _NO_SPACE:
             raise
-        raise NoSpaceError(path, needed, _free_bytes(path)) from None
+        raise NoSpaceError(path, needed, free_bytes(path)) from None
 
 
 def write_all(fd: int, data: bytes) -> None:

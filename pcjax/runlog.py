@@ -4,13 +4,16 @@ Library code reports through these objects (or through a `progress(done, total)`
 decide to print.
 """
 
+import contextlib
+import errno
 import json
 import math
 import os
 import sys
 import time
+import warnings
 
-from pcjax.files import atomic_write_bytes
+from pcjax.files import NoSpaceError, atomic_write_bytes, free_bytes
 
 
 def format_duration(seconds: float) -> str:
@@ -79,35 +82,100 @@ class Progress:
         return self.rate
 
 
-def read_jsonl(path) -> list:
-    """Records of a JSON-lines file; [] when it does not exist."""
+def read_jsonl(path, warn=None) -> list:
+    """Records (dicts) of a JSON-lines file; [] when it does not exist.
+
+    A last line that does not parse (a write cut short) is skipped and reported through warn(message) (default
+    warnings.warn); any other bad line raises ValueError naming the file and the line.
+    """
     if not os.path.isfile(path):
         return []
-    with open(path) as f:
-        return [json.loads(line) for line in f if line.strip()]
+    with open(path, encoding="utf-8", errors="replace") as f:
+        lines = f.read().split("\n")
+    records = []
+    for number, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError as error:
+            if number == len(lines):
+                (warn or warnings.warn)(f"{path}: line {number} is incomplete (a write cut short); skipped")
+                break
+            raise ValueError(f"{path}: line {number}: not JSON ({error.msg})") from None
+        if not isinstance(record, dict):
+            raise ValueError(f"{path}: line {number}: not a JSON object")
+        records.append(record)
+    return records
+
+
+class AppendOnlyFile:
+    """A file that gets whole lines appended, each in one os.write (readers never see half a line).
+
+    A failed or short write is undone (the file cut back to its length before) and reported once through
+    warn(message), naming the file; the file then gets no more lines (the run goes on).
+    """
+
+    def __init__(self, path: str, warn):
+        self.path, self.warn = path, warn
+        self.fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o666)
+
+    def append(self, text: str) -> None:
+        if self.fd is None:
+            return
+        data = text.encode()
+        size = os.fstat(self.fd).st_size
+        try:
+            if os.write(self.fd, data) != len(data):
+                raise OSError(errno.ENOSPC, "short write")
+        except OSError as error:
+            with contextlib.suppress(OSError):
+                os.ftruncate(self.fd, size)
+            if error.errno == errno.ENOSPC:
+                problem = str(NoSpaceError(self.path, len(data), free_bytes(self.path)))
+            else:
+                problem = f"{self.path}: cannot write ({error.strerror or error})"
+            self.warn(f"{problem}; no more lines go to it")
+            self.close()
+
+    def close(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
 
 
 class RunLog:
-    """Console + OUT/train.log + OUT/metrics.jsonl; silent (except errors) on processes other than 0."""
+    """Console + OUT/train.log + OUT/metrics.jsonl; silent (except errors) on processes other than 0.
+
+    Writing to the files never raises: a failure is reported once on the console (see AppendOnlyFile).
+    An OUT that cannot be created or written raises OSError naming it.
+    """
 
     def __init__(self, out: str, enabled: bool):
         self.enabled = enabled
         self.metrics_path = os.path.join(out, "metrics.jsonl")
         self._log = self._metrics = None
         if enabled:
-            os.makedirs(out, exist_ok=True)
-            self._log = open(os.path.join(out, "train.log"), "a")
-            self._metrics = open(self.metrics_path, "a")
+            try:
+                os.makedirs(out, exist_ok=True)
+                self._log = AppendOnlyFile(os.path.join(out, "train.log"), self.warning)
+                self._metrics = AppendOnlyFile(self.metrics_path, self.warning)
+            except OSError as error:
+                self.close()
+                raise OSError(error.errno, f"{out}: cannot write the run folder ({error.strerror})") from None
 
     def _write_log(self, text: str) -> None:
-        self._log.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {text}\n")
-        self._log.flush()
+        self._log.append(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {text}\n")
 
     def info(self, text: str) -> None:
         if not self.enabled:
             return
         print(text, flush=True)
         self._write_log(text)
+
+    def warning(self, text: str) -> None:
+        """On the console only (also on processes other than 0): the log files may be what failed."""
+        print(f"warning: {text}", file=sys.stderr, flush=True)
 
     def error(self, text: str) -> None:
         print(f"error: {text}", file=sys.stderr, flush=True)
@@ -116,17 +184,16 @@ class RunLog:
 
     def record(self, entry: dict) -> None:
         if self.enabled:
-            self._metrics.write(json.dumps(entry) + "\n")
-            self._metrics.flush()
+            self._metrics.append(json.dumps(entry) + "\n")
 
     def truncate_after(self, step: int) -> None:
         """Drop records past `step` (left by an interrupted run that is being resumed from `step`)."""
         if not self.enabled:
             return
         self._metrics.close()
-        kept = [r for r in read_jsonl(self.metrics_path) if r.get("step", 0) <= step]
+        kept = [r for r in read_jsonl(self.metrics_path, warn=self.warning) if r.get("step", 0) <= step]
         atomic_write_bytes(self.metrics_path, "".join(json.dumps(r) + "\n" for r in kept).encode())
-        self._metrics = open(self.metrics_path, "a")
+        self._metrics = AppendOnlyFile(self.metrics_path, self.warning)
 
     def close(self) -> None:
         for handle in (self._log, self._metrics):
