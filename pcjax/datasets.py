@@ -31,7 +31,10 @@ class Dataset:
     classes: callable(table) -> class names in the paper's order (classes absent from it follow, sorted).
     paper_key: section of pcjax/paper_tables.json, or None.
     train_rows: callable(table, shot=, seed=) -> training rows, or None when the dataset is test-only.
-    eval_groups: callable(table) -> {group name: rows} evaluated and reported separately.
+    eval_groups: callable(table) -> {group name: rows} evaluated and reported separately (by train.py).
+    test_rows: callable(table) -> the rows evaluate.py evaluates, or None: the eval groups together.
+    class_groups: callable(table) -> {group name: classes} whose class means evaluate.py reports beside the mean
+        over all classes (ObjectNet3D: novel, base, all).
     builder: "module:function" building the table from the raw download, or None.
     """
 
@@ -41,6 +44,8 @@ class Dataset:
     paper_key: str | None = None
     train_rows: Callable | None = _default_train_rows
     eval_groups: Callable = _default_eval_groups
+    test_rows: Callable | None = None
+    class_groups: Callable = lambda table: {}
     builder: str | None = None
     test_only_reason: str = ""
 
@@ -53,6 +58,22 @@ def _synthetic_train(table, *, shot=None, seed=0):
     from pcjax.data import synthetic
 
     return tables.select(table, split="train", exclude=synthetic.UNSEEN_CLASSES, shot=shot, seed=seed)
+
+
+def _objectnet3d_class_groups(table) -> dict:
+    novel = tables.OBJECTNET3D_NOVEL_CLASSES
+    return {
+        "novel": novel,
+        "base": tables.objectnet3d_base_classes(table),
+        "all": tables.evaluation_classes("objectnet3d", table),
+    }
+
+
+def _synthetic_class_groups(table) -> dict:
+    from pcjax.data import synthetic
+
+    present = np.unique(table["cls_name"]).tolist()
+    return {"seen": [c for c in present if c not in synthetic.UNSEEN_CLASSES], "unseen": synthetic.UNSEEN_CLASSES}
 
 
 def _synthetic_groups(table) -> dict:
@@ -80,6 +101,8 @@ DATASETS = {
             paper_key="objectnet3d_novel",
             train_rows=_objectnet3d_train,
             eval_groups=lambda table: {"novel": tables.zero_shot_eval(table)},
+            test_rows=lambda table: tables.select(table, split="val"),
+            class_groups=_objectnet3d_class_groups,
             builder="pcjax.data.build:build_objectnet3d",
         ),
         Dataset(
@@ -91,7 +114,13 @@ DATASETS = {
             builder="pcjax.data.build:build_pix3d",
             test_only_reason="Pix3D is test-only in the paper: train on Pascal3D+, then run evaluate.py on Pix3D",
         ),
-        Dataset("synthetic", "annotations.csv", train_rows=_synthetic_train, eval_groups=_synthetic_groups),
+        Dataset(
+            "synthetic",
+            "annotations.csv",
+            train_rows=_synthetic_train,
+            eval_groups=_synthetic_groups,
+            class_groups=_synthetic_class_groups,
+        ),
     )
 }
 TABLE = Dataset("table", "")  # any annotation table given by its path
@@ -135,6 +164,12 @@ def evaluation_rows(entry: Dataset, table):
     """All the rows `entry` evaluates (its groups concatenated, in group order)."""
     groups = list(entry.eval_groups(table).values())
     return {name: np.concatenate([g[name] for g in groups]) for name in tables.COLUMNS}
+
+
+def testing_rows(entry: Dataset, table):
+    """The rows evaluate.py evaluates on `entry` (ObjectNet3D: the val split of all 100 classes, as the reference's
+    test script; others: the evaluation groups together)."""
+    return evaluation_rows(entry, table) if entry.test_rows is None else entry.test_rows(table)
 
 
 def class_order(entry: Dataset, table) -> tuple:

@@ -7,6 +7,7 @@ dataset's class order (the paper's); "mean" is over classes, "global" over all o
 import json
 import math
 import os
+import time
 from importlib import resources
 
 import numpy as np
@@ -52,50 +53,220 @@ def _int_metadata(meta: dict, key: str, path) -> int | None:
         raise ValueError(f"{path}: metadata {key!r} is not an integer: {meta[key]!r}") from None
 
 
+# ------------------------------------------------------------------------------------------------ image checks
+
+
+def check_images(rows, data_root) -> dict:
+    """Image problems of `rows` found from the image headers (each image read once), by the rule of
+    tables.validate_images (whose messages number the rows of the table it is given, here a selection):
+    {"unreadable": (N,) bool (missing or unreadable image), "outside": (N,) bool (box not inside its image: left,
+    upper >= 0, right <= width, lower <= height), "messages": {row index: text naming the image and the object}}."""
+    count = tables.num_rows(rows)
+    unreadable, outside, messages = np.zeros(count, bool), np.zeros(count, bool), {}
+    sizes = {}
+    for k, (im_path, box) in enumerate(zip(rows["im_path"].tolist(), tables.boxes_of(rows), strict=True)):
+        if im_path not in sizes:
+            sizes[im_path] = tables.image_size(os.path.join(data_root, im_path))
+        where = f"{im_path} object {int(rows['object'][k])}"
+        if sizes[im_path] is None:
+            unreadable[k] = True
+            messages[k] = f"{where}: image {os.path.join(data_root, im_path)!r} is missing or unreadable"
+            continue
+        height, width = sizes[im_path]
+        left, upper, right, lower = box
+        if left < 0 or upper < 0 or right > width or lower > height:
+            outside[k] = True
+            messages[k] = f"{where}: box ({left:g}, {upper:g}, {right:g}, {lower:g}) outside the {width}x{height} image"
+    return {"unreadable": unreadable, "outside": outside, "messages": messages}
+
+
 # ------------------------------------------------------------------------------------------------ predicting
 
 
-def predict_table(params, state, rows, data_root, *, batch_size=64, image_size=224, workers=2, progress=None):
-    """Predictions for every row of `rows` (GT-box crops) -> (pred (N, 3), gt (N, 3)) degrees.
+def predict_rows(
+    params,
+    state,
+    rows,
+    data_root,
+    *,
+    batch_size=64,
+    image_size=224,
+    workers=2,
+    progress=None,
+    boxes=None,
+    flip_aggregation=False,
+    features=False,
+    skip_bad=False,
+    fold_batch_norm=True,
+):
+    """Predictions for every row of `rows` -> dict.
 
-    Runs model.predict on fixed-size batches (the last one padded) so it compiles once. Raises RuntimeError if
-    the loader did not deliver every row. progress: optional callable(done, total).
+    Crops of the ground-truth boxes, or of `boxes` ((N, 4) left, upper, right, lower pixels, e.g. detections),
+    predicted in fixed-size batches (the last one padded: one compiled program) while the loader's threads decode
+    the next ones. flip_aggregation: also the mirrored crops, `inference.aggregate_flip`. features: keep the encoder
+    features. skip_bad: rows of a missing or undecodable image are left out (else loader.BadImageError).
+    fold_batch_norm: run the forward with batch norm folded into the convolutions (pcjax.fold; same predictions).
+    progress: optional callable(done, total).
+
+    Returns {"angles": (N, 3) degrees, "confidence": (N, 3) softmax probability of each chosen bin, "mirrored":
+    (N,) bool, "features": (N, D) or None, "bad": (N,) bool rows of bad images (NaN predictions), "bad_paths":
+    sorted image paths that failed, "images_per_s": crops per second, compilation excluded}.
     """
     import jax
 
-    from pcjax import model
+    from pcjax import fold, inference
     from pcjax.data import loader
 
     if batch_size < 1:
         raise ValueError(f"batch size must be >= 1, got {batch_size}")
     total = tables.num_rows(rows)
-    predictions, labels = np.full((total, 3), np.nan, np.float32), np.full((total, 3), np.nan, np.float32)
+    if total == 0:
+        raise ValueError("no rows to predict")
+    if fold_batch_norm:
+        params, state = fold.fold_model(params, state)
     params, state = jax.device_put((params, state), jax.local_devices()[0])
-    done = 0
-    with loader.eval_batches(rows, data_root, batch_size=batch_size, image_size=image_size, workers=workers) as it:
-        for batch in it:
-            n = batch["images"].shape[0]
-            images = batch["images"]
-            if n < batch_size:
-                images = np.concatenate([images, np.zeros((batch_size - n, *images.shape[1:]), images.dtype)])
-            predictions[done : done + n] = np.asarray(model.predict(params, state, images))[:n]
-            labels[done : done + n] = batch["angles"]
-            done += n
-            if progress is not None:
-                progress(done, total)
-    if done != total or np.isnan(predictions).any():
-        raise RuntimeError(f"predicted {done} of {total} rows: the loader stopped early")
-    return predictions, labels
+    forward = inference.predict_with_features if features else inference.predict_with_confidence
+    result = {
+        "angles": np.full((total, 3), np.nan, np.float32),
+        "confidence": np.full((total, 3), np.nan, np.float32),
+        "mirrored": np.zeros(total, bool),
+        "features": None,
+    }
+    done, bad, bad_paths = np.zeros(total, bool), np.zeros(total, bool), set()
+    paths = np.array([os.path.join(data_root, p) for p in rows["im_path"]])
+
+    def pad(images):
+        short = batch_size - len(images)
+        return images if short == 0 else np.concatenate([images, np.zeros((short, *images.shape[1:]), images.dtype)])
+
+    def store(index, outputs, outputs_mirror):
+        n = len(index)
+        angles, confidence = (np.asarray(x)[:n] for x in outputs[:2])
+        if outputs_mirror is not None:
+            mirror = [np.asarray(x)[:n] for x in outputs_mirror[:2]]
+            angles, confidence, result["mirrored"][index] = inference.aggregate_flip(angles, confidence, *mirror)
+        result["angles"][index], result["confidence"][index] = angles, confidence
+        if features:
+            feats = np.asarray(outputs[2])[:n]
+            if result["features"] is None:
+                result["features"] = np.full((total, feats.shape[1]), np.nan, np.float32)
+            result["features"][index] = feats
+        done[index] = True
+        if progress is not None:
+            progress(int(done.sum()), total)
+
+    warm_up = np.zeros((batch_size, image_size, image_size, 3), np.float32)
+    jax.block_until_ready(forward(params, state, warm_up))  # compiled before the clock starts
+    start = time.perf_counter()
+    if progress is not None:
+        progress(0, total)
+    todo = np.arange(total)
+    while len(todo):
+        crop_boxes = None if boxes is None else np.asarray(boxes, np.float64)[todo]
+        pending = None
+        try:
+            subset = tables.rows_take(rows, todo)
+            with loader.eval_batches(
+                subset,
+                data_root,
+                batch_size=batch_size,
+                image_size=image_size,
+                flip=flip_aggregation,
+                workers=workers,
+                boxes=crop_boxes,
+            ) as batches:
+                for batch in batches:
+                    outputs = forward(params, state, pad(batch["images"]))  # dispatched: runs while we store
+                    mirror = forward(params, state, pad(batch["images_flipped"])) if flip_aggregation else None
+                    if pending is not None:
+                        store(*pending)
+                    pending = (todo[batch["index"]], outputs, mirror)
+            if pending is not None:
+                store(*pending)
+            break
+        except loader.BadImageError as error:
+            if pending is not None:
+                store(*pending)
+            failed = (paths == error.path) & ~done
+            if not skip_bad or not failed.any():
+                raise
+            bad |= failed
+            bad_paths.add(error.path)
+            todo = np.flatnonzero(~done & ~bad)
+    if not np.all(done | bad):
+        raise RuntimeError(f"predicted {int(done.sum())} of {total} rows: the loader stopped early")
+    elapsed, predicted = time.perf_counter() - start, int(done.sum())
+    result["images_per_s"] = predicted / elapsed if predicted and elapsed > 0 else math.nan
+    result.update(bad=bad, bad_paths=sorted(bad_paths))
+    return result
 
 
-def evaluate(params, state, rows, data_root, *, order=(), **kwargs):
+def evaluate(params, state, rows, data_root, *, order=(), thresholds=(30.0,), **kwargs):
     """(summary (pcjax.metrics.summarize, classes in `order` first), predictions (N, 3) degrees, errors (N,)
-    degrees) of the model on `rows`. kwargs go to predict_table."""
+    degrees) of the model on `rows` (ground-truth boxes). kwargs go to predict_rows (not skip_bad: every row
+    must be predicted)."""
     from pcjax import metrics
 
-    pred, gt = predict_table(params, state, rows, data_root, **kwargs)
-    errors = np.asarray(metrics.rotation_errors(pred, gt), np.float64)
-    return metrics.summarize(errors, rows["cls_name"], order=order), pred, errors
+    predicted = predict_rows(params, state, rows, data_root, **kwargs)
+    pred = predicted["angles"]
+    errors = metrics.rotation_errors(pred, tables.angles_of(rows))
+    return metrics.summarize(errors, rows["cls_name"], thresholds=thresholds, order=order), pred, errors
+
+
+def evaluate_protocol(params, state, rows, data_root, *, order=(), thresholds=(30.0,), matches=None, **kwargs):
+    """One evaluation of evaluate.py: predictions, errors and summary on `rows`, on ground-truth or detected boxes.
+
+    matches: pcjax.detections.match_objects for `rows`, or None for ground-truth boxes. The pose is predicted on
+    the matched boxes; an unmatched object gets rotation error 180° (never skipped). Rows of bad images
+    (kwargs skip_bad=True) are left out of everything. kwargs go to predict_rows.
+
+    Returns {"rows": rows evaluated, "predicted": (N,) bool (False: no detection, error 180°), "angles" (N, 3)
+    degrees (NaN when unmatched), "confidence" (N, 3),
+    "mirrored" (N,), "errors" (N,) degrees, "summary", "matches" (for the rows evaluated, or None), "features",
+    "bad_paths", "bad_objects" (rows left out), "images_per_s"}.
+    """
+    from pcjax import metrics
+    from pcjax.detections import UNMATCHED_ERROR_DEG
+
+    total = tables.num_rows(rows)
+    predicted_rows = np.arange(total) if matches is None else np.flatnonzero(matches["matched"])
+    count = len(predicted_rows)
+    angles, confidence = np.full((total, 3), np.nan, np.float32), np.full((total, 3), np.nan, np.float32)
+    mirrored, bad, feats = np.zeros(total, bool), np.zeros(total, bool), None
+    bad_paths, rate = [], math.nan
+    if count:
+        boxes = None if matches is None else matches["boxes"][predicted_rows]
+        got = predict_rows(params, state, tables.rows_take(rows, predicted_rows), data_root, boxes=boxes, **kwargs)
+        angles[predicted_rows], confidence[predicted_rows] = got["angles"], got["confidence"]
+        mirrored[predicted_rows], bad[predicted_rows] = got["mirrored"], got["bad"]
+        if got["features"] is not None:
+            feats = np.full((total, got["features"].shape[1]), np.nan, np.float32)
+            feats[predicted_rows] = got["features"]
+        bad_paths, rate = got["bad_paths"], got["images_per_s"]
+    errors = np.full(total, UNMATCHED_ERROR_DEG)
+    if count:
+        errors[predicted_rows] = metrics.rotation_errors(angles[predicted_rows], tables.angles_of(rows)[predicted_rows])
+    keep = np.flatnonzero(~bad)
+    if len(keep) == 0:
+        raise ValueError(f"no object left to evaluate: all {total} are in bad images")
+    kept_rows = tables.rows_take(rows, keep)
+    summary = metrics.summarize(errors[keep], kept_rows["cls_name"], thresholds=thresholds, order=order)
+    predicted = np.zeros(total, bool)
+    predicted[predicted_rows] = True
+    return {
+        "rows": kept_rows,
+        "predicted": predicted[keep],
+        "angles": angles[keep],
+        "confidence": confidence[keep],
+        "mirrored": mirrored[keep],
+        "errors": errors[keep],
+        "summary": summary,
+        "matches": None if matches is None else {k: np.asarray(v)[keep] for k, v in matches.items()},
+        "features": None if feats is None else feats[keep],
+        "bad_paths": bad_paths,
+        "bad_objects": int(bad.sum()),
+        "images_per_s": rate,
+    }
 
 
 # ------------------------------------------------------------------------------------------------ baselines
@@ -134,8 +305,9 @@ def mean_pose_baseline(train_angles, eval_rows, order=()):
 # ---------------------------------------------------------------------------------------------- paper figures
 
 
-def read_paper_tables(path: str | None = None) -> dict:
-    """The paper's reported figures: pcjax's own copy (package data), or the JSON file at `path`."""
+def read_paper_tables(path: str | None = None, section: str | None = None) -> dict:
+    """The paper's reported figures: pcjax's own copy (package data), or the JSON file at `path`. With `section`
+    (a paper_key), that section is checked (`check_paper_section`) so that a malformed file fails here."""
     try:
         if path is None:
             text = resources.files("pcjax").joinpath(PAPER_TABLES).read_text(encoding="utf-8")
@@ -148,16 +320,49 @@ def read_paper_tables(path: str | None = None) -> dict:
         raise ValueError(f"{path}: unreadable paper figures ({error})") from error
     if not isinstance(paper, dict):
         raise ValueError(f"{path}: paper figures must be a JSON object, got {type(paper).__name__}")
+    if section is not None and section in paper:
+        check_paper_section(paper[section], f"{path}: {section}")
     return paper
 
 
-def paper_rows(paper: dict, paper_key: str | None) -> dict:
-    """{row name: {class: {"acc30": …, "mederr": …}}, plus "mean"/"global"} for the PoseContrast rows of one
-    section of the paper's figures ({} when the section is absent)."""
+def _is_number(value) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def check_paper_section(section, where: str) -> None:
+    """ValueError naming `where` and the entry unless `section` is {"classes": [names], "rows": {method:
+    {"acc30"/"mederr": [one number per class], "acc30_mean"/"mederr_mean"/"acc30_global": number}}}."""
+    if not isinstance(section, dict):
+        raise ValueError(f"{where}: expected an object with 'classes' and 'rows', got {type(section).__name__}")
+    classes, rows = section.get("classes"), section.get("rows")
+    if not isinstance(classes, list) or not all(isinstance(c, str) for c in classes):
+        raise ValueError(f"{where}.classes: expected a list of class names, got {classes!r}"[:300])
+    if not isinstance(rows, dict):
+        raise ValueError(f"{where}.rows: expected an object of methods, got {type(rows).__name__}")
+    for name, row in rows.items():
+        if not isinstance(row, dict):
+            raise ValueError(f"{where}.rows.{name}: expected an object of figures, got {type(row).__name__}")
+        for metric in (m for m in ("acc30", "mederr") if m in row):
+            values = row[metric]
+            if not isinstance(values, list) or len(values) != len(classes) or not all(map(_is_number, values)):
+                raise ValueError(f"{where}.rows.{name}.{metric}: expected {len(classes)} numbers, got {values!r}"[:300])
+        for key in ("acc30_mean", "mederr_mean", "acc30_global"):
+            if key in row and not _is_number(row[key]):
+                raise ValueError(f"{where}.rows.{name}.{key}: expected a number, got {row[key]!r}")
+
+
+def paper_classes(paper: dict, paper_key: str | None) -> tuple:
+    """The classes of one section of the paper's figures, in the paper's order (() when absent)."""
+    return tuple(paper.get(paper_key or "", {}).get("classes", ()))
+
+
+def paper_rows(paper: dict, paper_key: str | None, prefix: str | None = "PoseContrast") -> dict:
+    """{row name: {class: {"acc30": …, "mederr": …}}, plus "mean"/"global"} for the rows of one section of the
+    paper's figures whose name starts with `prefix` (None: every method); {} when the section is absent."""
     section = paper.get(paper_key or "", {})
     rows = {}
     for name, row in section.get("rows", {}).items():
-        if not name.startswith("PoseContrast"):
+        if prefix is not None and not name.startswith(prefix):
             continue
         per_class = {}
         for metric in ("acc30", "mederr"):
@@ -209,9 +414,50 @@ def evaluate_groups(params, state, groups: dict, data_root, *, order=(), train_a
     return results
 
 
-def per_object_records(rows, pred, errors) -> list:
-    """One JSON-ready dict per evaluated object: image, class, ground truth, prediction, error (degrees)."""
-    return [
-        {"im_path": str(p), "cls_name": str(c), "gt": g.tolist(), "pred": q.tolist(), "error_deg": float(e)}
-        for p, c, g, q, e in zip(rows["im_path"], rows["cls_name"], tables.angles_of(rows), pred, errors, strict=True)
-    ]
+OBJECT_COLUMNS = (
+    "im_path",
+    "object",
+    "cls_name",
+    "gt_azimuth",
+    "gt_elevation",
+    "gt_inplane",
+    "pred_azimuth",
+    "pred_elevation",
+    "pred_inplane",
+    "conf_azimuth",
+    "conf_elevation",
+    "conf_inplane",
+    "error_deg",
+)
+
+
+def object_records(evaluated: dict) -> list:
+    """One dict per evaluated object (evaluate_protocol's result): OBJECT_COLUMNS (angles in degrees, confidences
+    the softmax probability of each chosen bin), plus "mirrored" (flip aggregation kept the mirror) and, on
+    detections, "det_iou", "det_entry" (index in the detections file, -1: none), "det_score"."""
+    rows, matches = evaluated["rows"], evaluated["matches"]
+    gt = tables.angles_of(rows)
+    records = []
+    for k in range(tables.num_rows(rows)):
+        values = (
+            str(rows["im_path"][k]),
+            int(rows["object"][k]),
+            str(rows["cls_name"][k]),
+            *gt[k],
+            *evaluated["angles"][k],
+            *evaluated["confidence"][k],
+            evaluated["errors"][k],
+        )
+        record = {
+            name: value if isinstance(value, str | int) else float(value)
+            for name, value in zip(OBJECT_COLUMNS, values, strict=True)
+        }
+        record["mirrored"] = bool(evaluated["mirrored"][k])
+        if matches is not None:
+            record.update(
+                det_iou=float(matches["iou"][k]),
+                det_entry=int(matches["entry"][k]),
+                det_score=float(matches["score"][k]),
+            )
+        records.append(record)
+    return records

@@ -75,6 +75,22 @@ def summarize(errors_deg, class_names, thresholds=(30.0,), order=()):
     return {"classes": classes, "mean": mean, "global": overall}
 
 
+def class_mean(summary, classes) -> dict:
+    """Unweighted mean of each metric over the classes of `classes` present in summary["classes"]:
+    {"classes": how many were present, "accθ": …, "mederr": …}; ValueError when none is."""
+    rows = [summary["classes"][name] for name in classes if name in summary["classes"]]
+    if not rows:
+        raise ValueError(f"metrics: none of the classes {list(classes)[:5]} is in the summary")
+    keys = [key for key in rows[0] if key != "n"]
+    return {"classes": len(rows), **{key: float(np.mean([row[key] for row in rows])) for key in keys}}
+
+
+def azimuth_errors(pred_deg, gt_deg):
+    """(N, 3) x2 Euler angles in degrees -> (N,) float64 circular azimuth difference in degrees, in [0, 180]."""
+    difference = np.mod(np.asarray(pred_deg, np.float64)[:, 0] - np.asarray(gt_deg, np.float64)[:, 0], 360.0)
+    return np.minimum(difference, 360.0 - difference)
+
+
 def format_table(summary):
     """Summary dict from summarize -> fixed-width text table: one row per class, then mean and global."""
     metric_keys = [key for key in summary["global"] if key != "n"]
