@@ -12,6 +12,7 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
 from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
 from mcap.reader import make_reader
+from mcap.records import Message
 from mcap.writer import Writer
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
 from mcap_protobuf.schema import register_schema
@@ -316,3 +317,131 @@ def test_boxes_are_matched_to_frames_by_timestamp(weights, tmp_path, kind):
 
 def _xywh_box(x, y, w, h):
     return [x, y, x + w, y + h]
+
+
+def test_a_recording_cut_inside_a_chunk_keeps_the_frames_before_it(weights, tmp_path, capsys):
+    whole, source, out = tmp_path / "whole.mcap", tmp_path / "cut.mcap", tmp_path / "out.mcap"
+    write_foxglove_protobuf(whole, image_messages(24), chunk_size=8000)
+    with open(whole, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    assert len(chunks) >= 4
+    cut_chunk = chunks[len(chunks) // 2]
+    data = whole.read_bytes()
+    source.write_bytes(data[: cut_chunk.chunk_start_offset + cut_chunk.chunk_length // 2])
+    status = mcap_io.main(["--weights", weights[0], "--mcap", str(source), "--image-topic", IMAGE_TOPIC,
+                           "--out", str(out), "--batch-size", "4"])  # fmt: skip
+    assert status == mcap_io.EXIT_CUT
+    stderr = capsys.readouterr().err
+    assert "input cut: the recording ends inside a record at byte" in stderr
+    assert f"the last message read was {IMAGE_TOPIC} message" in stderr and "foxglove.CompressedImage" in stderr
+    messages, metadata, summary = read_output(out)  # a finished, indexed file
+    before = [t for t in (stamp(k) for k in range(24)) if t < cut_chunk.message_start_time]
+    assert [m.log_time for _, m, _ in messages[mcap_io.VIEWPOINTS_TOPIC]] == before
+    assert summary.statistics.message_count == 2 * len(before)
+    assert metadata["pcjax.run"]["cut"].startswith("the recording ends inside a record")
+    assert metadata["pcjax.run"]["exit_code"] == str(mcap_io.EXIT_CUT)
+    assert json.loads(metadata["pcjax.weights"]["image_size"]) == 32 and metadata["pcjax.weights"]["arch"] == "resnet18"
+    assert "--image-topic /camera/image" in metadata["pcjax.command"]["argv"]
+
+
+def test_bad_messages_are_skipped_named_and_counted(weights, tmp_path, capsys):
+    source, out = tmp_path / "in.mcap", tmp_path / "out.mcap"
+    with open(source, "wb") as f:
+        writer = Writer(f)
+        writer.start()
+        good = writer.register_channel(IMAGE_TOPIC, "protobuf", register_schema(writer, CompressedImage))
+        other = writer.register_channel("/other", "json", writer.register_schema("acme.Picture", "jsonschema", b"{}"))
+        for k in range(3):
+            image = foxglove_image(k)
+            if k == 1:
+                image.data = b"not an image"
+            writer.add_message(good, log_time=stamp(k), publish_time=stamp(k), data=image.SerializeToString())
+            writer.add_message(other, log_time=stamp(k) + 1, publish_time=stamp(k), data=b"{}")
+        writer.finish()
+    status = mcap_io.main(["--weights", weights[0], "--mcap", str(source), "--image-topic", IMAGE_TOPIC,
+                           "--image-topic", "/other", "--out", str(out)])  # fmt: skip
+    assert status == mcap_io.EXIT_SKIPPED
+    stderr = capsys.readouterr().err
+    assert (f"skipped: {IMAGE_TOPIC} message 1 (schema 'foxglove.CompressedImage', log time 1700000000.100000000 s): "
+            "undecodable image: cannot decode 12 bytes of png image data") in stderr  # fmt: skip
+    assert (
+        "skipped: /other message 0 (schema 'acme.Picture', log time 1700000000.000000001 s): unknown schema" in stderr
+    )
+    messages, metadata, _ = read_output(out)
+    assert [m.log_time for _, m, _ in messages[mcap_io.VIEWPOINTS_TOPIC]] == [stamp(0), stamp(2)]
+    skipped = metadata["pcjax.skipped"]
+    assert skipped["total"] == "4"
+    assert skipped[f"{IMAGE_TOPIC}: undecodable image"] == "1"
+    assert skipped["/other: unknown schema or encoding"] == "3"
+    assert "/other message 0" in skipped["/other: unknown schema or encoding (first)"]
+
+
+def test_missing_topics_and_non_mcap_input_fail_before_writing(weights, tmp_path, capsys):
+    source, out = tmp_path / "in.mcap", tmp_path / "out.mcap"
+    write_foxglove_protobuf(source, image_messages(1))
+    args = ["--weights", weights[0], "--out", str(out)]
+    assert mcap_io.main([*args, "--mcap", str(source), "--image-topic", "/nope"]) == mcap_io.EXIT_FAILED
+    assert "no topic /nope in the recording; its topics: /camera/image (1)" in capsys.readouterr().err
+    text = tmp_path / "notes.mcap"
+    text.write_text("hello, not a recording")
+    assert mcap_io.main([*args, "--mcap", str(text), "--image-topic", IMAGE_TOPIC]) == mcap_io.EXIT_FAILED
+    assert "not an MCAP file" in capsys.readouterr().err
+    assert not out.exists() and not list(tmp_path.glob(".tmp-*"))
+
+
+def test_quaternions_are_those_of_scipy():
+    rng = np.random.default_rng(5)
+    angles = np.concatenate([rng.uniform([0, -90, -180], [360, 90, 180], (200, 3)),
+                             [[0, 90, 0], [180, 0, 0], [0, 0, 180], [90, 0, 180], [0, -90, 0]]])  # fmt: skip
+    rotations = np.asarray(euler_to_matrix(angles), np.float64)
+    got = mcap_io.matrix_to_quaternion(rotations)
+    want = Rotation.from_matrix(rotations).as_quat()  # (x, y, z, w)
+    want *= np.where(want[:, 3:] < 0, -1, 1)
+    assert np.all(got[:, 3] >= 0)
+    np.testing.assert_allclose(np.abs(np.sum(got * want, -1)), 1.0, atol=1e-6)  # same rotation (q or -q at w = 0)
+    np.testing.assert_allclose(Rotation.from_quat(got).as_matrix(), rotations, atol=1e-6)
+
+
+def test_merge_orders_neighbouring_chunks_by_log_time():
+    def batch(*times):
+        return [(None, None, Message(channel_id=1, sequence=0, log_time=t, publish_time=t, data=b"")) for t in times]
+
+    merged = mcap_io.merge_in_log_time([batch(1, 5, 3), batch(4, 9), batch(8, 10)])
+    assert [m.log_time for _, _, m in merged] == [1, 3, 4, 5, 8, 9, 10]
+
+    def cut():
+        yield batch(2, 1)
+        raise mcap_io.RecordingCut("cut")
+
+    merged = mcap_io.merge_in_log_time(cut())
+    assert [next(merged)[2].log_time, next(merged)[2].log_time] == [1, 2]
+    with pytest.raises(mcap_io.RecordingCut):
+        next(merged)
+
+
+def test_boxes_go_to_their_nearest_frame():
+    def frame(k, t_ms):
+        position = mcap_io.Position(IMAGE_TOPIC, "", k, t_ms * 10**6)
+        return mcap_io.FrameMessage(position, t_ms * 10**6, t_ms * 10**6, "camera", None)
+
+    def boxes(t_ms, frame_id=""):
+        position = mcap_io.Position(BOXES_TOPIC, "", 0, t_ms * 10**6)
+        return mcap_io.Detections(position, t_ms * 10**6, frame_id, np.zeros((1, 4)))
+
+    matcher = mcap_io.BoxMatcher(max_skew_ns=50 * 10**6, delay_ns=100 * 10**6)
+    for item in (frame(0, 0), boxes(35), frame(1, 30), frame(2, 60), boxes(61, "other camera")):
+        (matcher.add_frame if isinstance(item, mcap_io.FrameMessage) else matcher.add_detections)(item)
+    matched = {f.position.index: d.stamp // 10**6 for f, d in matcher.ready(1000 * 10**6) if len(d.boxes)}
+    assert matched == {1: 35}  # 35 ms is within 50 ms of frame 0 too, but nearer to frame 1
+    assert matcher.unmatched == 1
+
+
+@pytest.mark.slow
+def test_memory_stays_flat_as_the_recording_grows(tmp_path):
+    from benchmarks.bench_mcap import measure
+
+    short, long = (measure(frames, tmp_path, width=160, height=120) for frames in (150, 1200))
+    assert short["frames"] == 150 and long["frames"] == 1200
+    rss = [mib for _, mib in long["samples"]]
+    assert max(rss) - rss[0] < 16, long["samples"]  # 1050 more frames (60 MB of them decoded) within 16 MiB
+    assert long["peak_mib"] - short["peak_mib"] < 32, (short, long)
