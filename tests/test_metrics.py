@@ -104,3 +104,21 @@ def test_rotation_errors_match_scipy():
 def test_bad_input_raises_clear_errors(errors, names, message):
     with pytest.raises(ValueError, match=message):
         summarize(np.asarray(errors), np.asarray(names))
+
+
+def test_class_mean_over_a_group_of_classes():
+    from pcjax.metrics import class_mean
+
+    summary = summarize(np.array([0.0, 90.0, 10.0, 50.0]), np.array(["car", "car", "boat", "bus"]))
+    got = class_mean(summary, ["car", "boat", "absent"])
+    assert got == {"classes": 2, "acc30": pytest.approx((0.5 + 1.0) / 2), "mederr": pytest.approx((45.0 + 10.0) / 2)}
+    with pytest.raises(ValueError, match="none of the classes"):
+        class_mean(summary, ["absent"])
+
+
+def test_azimuth_errors_are_circular():
+    from pcjax.metrics import azimuth_errors
+
+    pred = np.array([[350.0, 0, 0], [10.0, 5, 5], [180.0, 0, 0], [90.0, 0, 0]])
+    gt = np.array([[10.0, 0, 0], [350.0, -5, 0], [0.0, 0, 0], [90.0, 40, 40]])
+    np.testing.assert_allclose(azimuth_errors(pred, gt), [20.0, 20.0, 180.0, 0.0])
