@@ -12,6 +12,11 @@ Defaults are the paper's recipe (ResNet-50, batch 32, 15 epochs, Adam lr 1e-4 wi
 metrics.jsonl, checkpoints/step-…/ (every epoch and every --save-every steps; the newest two are kept),
 weights.safetensors, curves.png and the final evaluation.
 
+Exit status: 0 done; 1 bad input (options, tables, images, weights, a non-empty --out, a full disk: one line
+says what and where); 2 bad command line; 3 the loss, a gradient or the parameters became NaN or infinite (the last
+good checkpoint is kept); 130 SIGINT (Ctrl-C), 143 SIGTERM: the current step is finished and checkpointed, continue
+with --resume. More in docs/failures.md.
+
 Several machines: run the same command on each, with --coordinator HOST:PORT --num-processes N --process-id I
 (or JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID, or --distributed to let JAX detect a
 SLURM / Open MPI / Kubernetes cluster). Each process loads its share of every batch; process 0 writes.
@@ -31,9 +36,16 @@ def _env_int(name):
     return int(value) if value not in (None, "") else None
 
 
+class OneLineErrors(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line (no usage dump), exit status 2."""
+
+    def error(self, message):
+        self.exit(2, f"error: {message} (python train.py --help lists the options)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Options: one per TrainConfig field (defaults left None: the recipe fills them), plus run control."""
-    parser = argparse.ArgumentParser(
+    parser = OneLineErrors(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__
     )
     add = parser.add_argument
@@ -49,6 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
             options["type"] = _value_type(f)
         add(configs.flag_of(f), **options)
     add("--resume", action="store_true", help="continue from the newest checkpoint under --out")
+    add("--overwrite", action="store_true", help="start afresh in a non-empty --out, deleting the run there")
     add("--coordinator", default=os.environ.get("JAX_COORDINATOR_ADDRESS"), help="multi-host: HOST:PORT")
     add("--num-processes", type=int, default=_env_int("JAX_NUM_PROCESSES"), help="multi-host: process count")
     add("--process-id", type=int, default=_env_int("JAX_PROCESS_ID"), help="multi-host: this process's index")
@@ -68,6 +81,8 @@ def parse_args(argv):
     args = parser.parse_args(argv)
     if args.demo and args.recipe not in (None, "demo"):
         parser.error("--demo and --recipe are exclusive")
+    if args.resume and args.overwrite:
+        parser.error("--resume and --overwrite are exclusive")
     recipe = "demo" if args.demo or not argv else args.recipe
     base = configs.RECIPES[recipe] if recipe else configs.PAPER
     given = {f.name: getattr(args, f.name) for f in dataclasses.fields(configs.TrainConfig)}
@@ -100,13 +115,23 @@ def init_distributed(args) -> None:
 
 def main(argv=None) -> int:
     config, args = parse_args(sys.argv[1:] if argv is None else argv)
+    from pcjax import training
+
+    try:  # every process, before any of them can write (process 0 waits for the others in initialize)
+        training.prepare_run_folder(config.run_folder, resume=args.resume, overwrite=args.overwrite)
+    except (ValueError, OSError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
     init_distributed(args)
     import jax
 
-    from pcjax import training
     from pcjax.runlog import RunLog, format_duration
 
-    log = RunLog(config.run_folder, jax.process_index() == 0)
+    try:
+        log = RunLog(config.run_folder, jax.process_index() == 0)
+    except OSError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
     started = time.perf_counter()
     try:
         if args.recipe == "demo":
@@ -124,8 +149,11 @@ def main(argv=None) -> int:
     except (ValueError, FileExistsError, OSError) as error:
         log.error(str(error))
         return 1
-    except KeyboardInterrupt:
-        log.error("interrupted; continue with --resume (from the newest checkpoint)")
+    except training.Interrupted as stop:
+        log.error(f"{stop}; continue with --resume")
+        return stop.exit_code
+    except KeyboardInterrupt:  # before the run's handlers are in place
+        log.error("SIGINT: stopped; continue with --resume")
         return 130
     finally:
         log.close()

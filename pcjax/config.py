@@ -23,17 +23,14 @@ def _at_least(low):
     return lambda v: v >= low or f"must be >= {low}"
 
 
-def _finite_at_least(low):
-    return lambda v: (math.isfinite(v) and v >= low) or f"must be a finite number >= {low}"
-
-
-def _finite_above(low):
-    return lambda v: (math.isfinite(v) and v > low) or f"must be a finite number > {low}"
+def _above(low):
+    return lambda v: v > low or f"must be > {low}"
 
 
 def _option(default, help: str, *, check=None, choices=None, trajectory=False, flag=None):
     """A dataclass field carrying its command-line help, check (value -> True or a message), choices, whether it
-    shapes the run's trajectory (resume refuses a change) and a custom flag name."""
+    shapes the run's trajectory (resume refuses a change) and a custom flag name. Every float must be finite
+    besides (TrainConfig.__post_init__)."""
     meta = {"help": help, "check": check, "choices": choices, "trajectory": trajectory, "flag": flag}
     return field(default=default, metadata=meta)
 
@@ -59,11 +56,11 @@ class TrainConfig:
         trajectory=True,
     )
     epochs: int = _option(15, "epochs", check=_at_least(1))
-    lr: float = _option(1e-4, "learning rate of the head", check=_finite_at_least(0.0), trajectory=True)
+    lr: float = _option(1e-4, "learning rate of the head", check=_at_least(0.0), trajectory=True)
     lr_feat: float = _option(
         1e-4,
         "learning rate of the encoder (0 freezes it, batch norm included)",
-        check=_finite_at_least(0.0),
+        check=_at_least(0.0),
         trajectory=True,
     )
     lr_step: int | None = _option(
@@ -72,17 +69,15 @@ class TrainConfig:
         check=_at_least(0),
         trajectory=True,
     )
-    tau: float = _option(0.5, "PoseNCE temperature", check=_finite_above(0.0), trajectory=True)
+    tau: float = _option(0.5, "PoseNCE temperature", check=_above(0.0), trajectory=True)
     weighting: str = _option("linear", "PoseNCE weighting of the pose distance", choices=WEIGHTINGS, trajectory=True)
-    pose_nce: float = _option(
-        1.0, "κ, weight of PoseNCE (0: angle loss only)", check=_finite_at_least(0.0), trajectory=True
-    )
+    pose_nce: float = _option(1.0, "κ, weight of PoseNCE (0: angle loss only)", check=_at_least(0.0), trajectory=True)
     info_nce: bool = _option(False, "InfoNCE instead of PoseNCE (uniform weights of the negatives)", trajectory=True)
     flip: bool = _option(True, "horizontally flipped views", trajectory=True)
     rot: float = _option(
         15.0,
         "rotated views by ±ROT degrees (0: none)",
-        check=lambda v: (math.isfinite(v) and 0.0 <= v <= 180.0) or "must be in [0, 180] degrees",
+        check=lambda v: 0.0 <= v <= 180.0 or "must be in [0, 180] degrees",
         trajectory=True,
     )
     shot: int | None = _option(
@@ -91,16 +86,22 @@ class TrainConfig:
         check=_at_least(1),
         trajectory=True,
     )
+    skip_bad: bool = _option(
+        False,
+        "leave out rows whose image is missing or unreadable or whose box is not inside it (counted in the log) and "
+        "replace training samples whose image fails to decode, instead of stopping with an error",
+        trajectory=True,
+    )
     image_size: int = _option(224, "crop side in pixels", check=_at_least(MIN_IMAGE_SIZE), trajectory=True)
     precision: str = _option("f32", "bf16: bf16 activations, f32 params/optimiser", choices=PRECISIONS, trajectory=True)
-    seed: int = _option(0, "random seed of the model and the data order", trajectory=True)
+    seed: int = _option(0, "random seed of the model and the data order", check=_at_least(0), trajectory=True)
     out: str | None = _option(None, "run folder (default runs/<dataset>)")
     steps: int | None = _option(None, "stop after this many steps in total (quick runs)", check=_at_least(1))
     save_every: int = _option(0, "also checkpoint every N steps (0: only at epoch ends)", check=_at_least(0))
     workers: int = _option(4, "image loading threads (0: in the training thread)", check=_at_least(0))
     eval_bs: int = _option(64, "batch size of validation", check=_at_least(1))
     eval: bool = _option(True, "validate after every epoch and evaluate at the end")
-    log_every: float = _option(10.0, "seconds between progress lines when not on a terminal", check=_finite_above(0))
+    log_every: float = _option(10.0, "seconds between progress lines when not on a terminal", check=_above(0))
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -108,6 +109,8 @@ class TrainConfig:
             check, choices = f.metadata["check"], f.metadata["choices"]
             if value is None:
                 continue
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ValueError(f"{flag_of(f)} must be a finite number, got {value!r}")
             if choices is not None and value not in choices:
                 raise ValueError(f"{flag_of(f)} must be one of {', '.join(choices)}, got {value!r}")
             verdict = check(value) if check is not None else True

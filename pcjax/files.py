@@ -22,16 +22,20 @@ def format_bytes(n: int) -> str:
     return f"{n} B"
 
 
-class NoSpaceError(OSError):
+class FileError(OSError):
+    """An OSError (errno kept) whose message starts with the file it is about; str() is that message alone."""
+
+    def __str__(self):
+        return self.strerror
+
+
+class NoSpaceError(FileError):
     """A write failed for lack of space (ENOSPC, or a quota); the message names the file and the sizes."""
 
     def __init__(self, path, needed: int, free: int):
         message = f"{path}: no space left on device (writing {format_bytes(needed)}, {format_bytes(free)} free)"
         super().__init__(errno.ENOSPC, message)
         self.path, self.needed, self.free = str(path), needed, free
-
-    def __str__(self):
-        return self.strerror
 
 
 def free_bytes(path) -> int:

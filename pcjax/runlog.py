@@ -13,7 +13,7 @@ import sys
 import time
 import warnings
 
-from pcjax.files import NoSpaceError, atomic_write_bytes, free_bytes
+from pcjax.files import FileError, NoSpaceError, atomic_write_bytes, free_bytes
 
 
 def format_duration(seconds: float) -> str:
@@ -162,7 +162,7 @@ class RunLog:
                 self._metrics = AppendOnlyFile(self.metrics_path, self.warning)
             except OSError as error:
                 self.close()
-                raise OSError(error.errno, f"{out}: cannot write the run folder ({error.strerror})") from None
+                raise FileError(error.errno, f"{out}: cannot write the run folder ({error.strerror})") from None
 
     def _write_log(self, text: str) -> None:
         self._log.append(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {text}\n")

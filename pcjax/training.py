@@ -1,27 +1,137 @@
 """The training run: setup, epochs, validation, checkpoints, the final report. `train.py` is a thin command line over
-`train(config, log)`.
+`prepare_run_folder(...)` and `train(config, log)`.
 
 A run is a `TrainConfig` (pcjax.config) and a `RunLog`. Writes under the run folder: train.log, metrics.jsonl (one
 JSON object per step and per epoch), checkpoints/step-…/ (every epoch and every `save_every` steps; the newest two
 are kept), weights.safetensors, curves.png and the final evaluation (eval.json, eval.png).
+
+What goes wrong, and what then (docs/failures.md): bad rows are refused at setup (or left out, counted, with
+skip_bad); a non-finite loss, gradient or parameter stops the run at the step (NonFiniteLoss) with the last good
+checkpoint kept; SIGTERM / SIGINT during the steps finish the current step, checkpoint it and raise Interrupted;
+the epoch checkpoint is written before validation, so a failed validation loses no training.
 """
 
+import contextlib
+import functools
 import math
 import os
+import shutil
+import signal
+import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 from pcjax import datasets, evaluation, report
 from pcjax.config import TrainConfig
 from pcjax.files import atomic_write_json
-from pcjax.runlog import Progress, RunLog, format_duration
+from pcjax.runlog import Progress, RunLog, format_duration, read_jsonl
 
 SYNTHETIC_SEED = 0
 SYNTHETIC_SIZE = 128
 
 
+# What a run writes into its folder (and --overwrite deletes): files, the checkpoints folder, evaluate.py's reports
+RUN_OUTPUTS = ("train.log", "metrics.jsonl", "weights.safetensors", "curves.png", "eval.json", "eval.png")
+RUN_FOLDERS = ("checkpoints",)
+LOG_FILES = ("train.log", "metrics.jsonl")
+EVAL_FOLDER_PREFIX = "eval-"
+MULTI_PROCESS_STOP_EVERY = 10  # steps between the processes' agreement on a stop signal (a blocking collective)
+
+
 class NonFiniteLoss(RuntimeError):
-    """The loss or the gradient of a step was NaN or infinite."""
+    """The loss or the gradient of a step, or the parameters after its update, were NaN or infinite."""
+
+
+class Interrupted(BaseException):
+    """SIGTERM or SIGINT stopped the run. A BaseException, like KeyboardInterrupt, so that no `except Exception`
+    on the way turns it into another error. `exit_code`: 128 + the signal number (143 SIGTERM, 130 SIGINT)."""
+
+    def __init__(self, signum: int, detail: str):
+        super().__init__(f"{signal.Signals(signum).name}: {detail}")
+        self.signum = signum
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum
+
+
+class StopSignals:
+    """SIGTERM and SIGINT handlers for a run. Inside `deferring()` (the training steps) a first signal only sets
+    `signum`: the loop stops after the current step, checkpointed. Elsewhere, or at a second signal, the handler
+    raises Interrupted at once (outside the steps nothing is lost: the newest checkpoint holds the last step)."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self):
+        self.signum = None
+        self._deferred = False
+
+    def _handle(self, signum, frame):
+        if self._deferred and self.signum is None:
+            self.signum = signum
+            return
+        raise Interrupted(signum, "stopped")
+
+    @contextlib.contextmanager
+    def installed(self):
+        """Handlers in place for the block (only in the main thread, the only one Python delivers signals to)."""
+        if threading.current_thread() is not threading.main_thread():
+            yield self
+            return
+        previous = {signum: signal.signal(signum, self._handle) for signum in self.SIGNALS}
+        try:
+            yield self
+        finally:
+            for signum, handler in previous.items():
+                signal.signal(signum, handler)
+
+    @contextlib.contextmanager
+    def deferring(self):
+        """A signal during the block waits for the loop to stop at a step boundary; one that the loop did not act
+        on raises Interrupted when the block ends."""
+        self._deferred = True
+        try:
+            yield
+        finally:
+            self._deferred = False
+        if self.signum is not None:
+            raise Interrupted(self.signum, "stopped")
+
+
+def prepare_run_folder(out: str, *, resume: bool, overwrite: bool) -> None:
+    """Refuse a run folder that holds a run (`_run_entries`), unless resuming it; with `overwrite`, first delete
+    what a run writes there (RUN_OUTPUTS, RUN_FOLDERS, evaluate.py's eval-* folders, temporary leftovers; other
+    files stay). Raises ValueError naming the folder."""
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise ValueError(f"--out {out} is not a folder")
+    found = _run_entries(out)
+    if not found or resume:
+        return
+    if not overwrite:
+        shown = ", ".join(found[:4]) + (", …" if len(found) > 4 else "")
+        raise ValueError(
+            f"--out {out} is not empty ({shown}): --resume continues the run there, --overwrite replaces it"
+        )
+    for name in sorted(os.listdir(out)):
+        path = os.path.join(out, name)
+        if os.path.isdir(path) and (name in RUN_FOLDERS or name.startswith((EVAL_FOLDER_PREFIX, ".tmp-"))):
+            shutil.rmtree(path)
+        elif name in RUN_OUTPUTS or name.startswith(".tmp-"):
+            os.unlink(path)
+
+
+def _run_entries(out: str) -> list:
+    """What in `out` makes it a run folder not to write over: everything but the two log files, and the metrics
+    log too once it holds a step (so a run that failed before its first step can be fixed and started again)."""
+    entries = sorted(os.listdir(out)) if os.path.isdir(out) else []
+    found = [name for name in entries if name not in LOG_FILES]
+    if "metrics.jsonl" in entries:
+        try:
+            stepped = any(r.get("kind") == "step" for r in read_jsonl(os.path.join(out, "metrics.jsonl")))
+        except ValueError:
+            stepped = True
+        found += ["metrics.jsonl"] if stepped else []
+    return found
 
 
 # -------------------------------------------------------------------------------------------------- setup
@@ -94,11 +204,16 @@ class Run:
     p_step: object
     rng_data: list
     replicated: tuple
+    paper: dict  # the paper's figures beside the final report ({} when the dataset has none)
+    left_out: dict  # {"train" | "validation": {reason: rows}} left out at setup by skip_bad
     step: int = 0
     last_saved: str | None = None
     rate: float = math.nan
     start_time: float = field(default_factory=time.perf_counter)
     progress: Progress | None = None
+    stop: StopSignals = field(default_factory=StopSignals)
+    replaced: int = 0  # training samples whose image failed to decode, replaced (skip_bad)
+    bad_paths: set = field(default_factory=set)  # those images
 
     @property
     def out(self) -> str:
@@ -116,6 +231,8 @@ class Run:
 
 
 def _read_rows(config: TrainConfig, log: RunLog):
+    """The dataset's rows: (entry, table path, image root, training rows, validation groups, all validation rows,
+    class order, {part: {reason: rows left out}}). Images and boxes are checked (see `_usable`)."""
     from pcjax.data import table as tables
 
     entry, table_path, root = datasets.resolve(config.dataset, config.data_root)
@@ -126,9 +243,50 @@ def _read_rows(config: TrainConfig, log: RunLog):
     if unusable:
         counts = ", ".join(f"{reason} {n}" for reason, n in unusable.items())
         log.info(f"{table_path}: rows left out of training and evaluation (nothing to learn from): {counts}")
+    left_out = {}
     train_rows = datasets.training_rows(entry, table, shot=config.shot, seed=config.seed)
-    groups, val_rows = entry.eval_groups(table), datasets.evaluation_rows(entry, table)
-    return entry, table_path, root, train_rows, groups, val_rows, datasets.class_order(entry, table)
+    train_rows, left_out["train"] = _usable(train_rows, "training", config, root, table_path, log)
+    groups = entry.eval_groups(table)
+    if config.eval:
+        if not sum(tables.num_rows(rows) for rows in groups.values()):
+            raise ValueError(
+                f"{table_path}: no validation rows ({entry.name}: {', '.join(groups)}); --no-eval trains without"
+            )
+        checked = {
+            name: _usable(rows, f"{name} validation", config, root, table_path, log) for name, rows in groups.items()
+        }
+        groups = {name: rows for name, (rows, _) in checked.items()}
+        left_out["validation"] = {
+            reason: sum(counts[reason] for _, counts in checked.values()) for reason in tables.IMAGE_REASONS
+        }
+    return (
+        entry,
+        table_path,
+        root,
+        train_rows,
+        groups,
+        tables.concat(groups.values()),
+        datasets.class_order(entry, table),
+        left_out,
+    )
+
+
+def _usable(rows, what: str, config: TrainConfig, root: str, table_path: str, log: RunLog):
+    """(rows, {reason: rows left out}): rows whose image reads and whose box lies inside it (tables.check_images).
+    A bad row is a ValueError naming it (and counting the others) unless config.skip_bad: then it is left out and
+    counted in the log."""
+    from pcjax.data import table as tables
+
+    check = tables.check_images(rows, root, table_path)
+    if not check.problems:
+        return rows, check.counts
+    counts = ", ".join(f"{reason.replace('_', ' ')} {n}" for reason, n in check.counts.items() if n)
+    if not config.skip_bad:
+        others = len(check.problems) - 1
+        more = f" (and {others} more {what} rows: {counts} in all)" if others else ""
+        raise ValueError(f"{check.problems[0]}{more}; --skip-bad leaves such rows out")
+    log.info(f"--skip-bad: left out {len(check.problems)} {what} rows ({counts}); the first: {check.problems[0]}")
+    return tables.rows_take(rows, check.usable), check.counts
 
 
 def setup(config: TrainConfig, log: RunLog, resume: bool = False) -> Run:
@@ -147,7 +305,8 @@ def setup(config: TrainConfig, log: RunLog, resume: bool = False) -> Run:
         raise ValueError(
             f"--bs {config.bs} must split evenly over {process_count} processes x {len(devices)} local devices"
         )
-    entry, table_path, root, train_rows, val_groups, val_rows, order = _read_rows(config, log)
+    entry, table_path, root, train_rows, val_groups, val_rows, order, left_out = _read_rows(config, log)
+    paper = evaluation.read_paper_tables() if config.eval else {}
     per_epoch = loader.steps_per_epoch(tables.num_rows(train_rows), config.bs)
     if per_epoch == 0:
         raise ValueError(
@@ -166,6 +325,7 @@ def setup(config: TrainConfig, log: RunLog, resume: bool = False) -> Run:
     step, last_saved = 0, checkpoint.latest(config.run_folder) if resume else None
     if resume and last_saved is None:
         log.info(f"--resume: no checkpoint under {checkpoint.checkpoint_dir(config.run_folder)} yet, starting afresh")
+        log.truncate_after(0)
     elif resume:
         params, state, opt_state, meta = checkpoint.load(last_saved, opt_state, like=(params, state))
         check_resumable(meta, config, per_epoch, last_saved)
@@ -204,6 +364,8 @@ def setup(config: TrainConfig, log: RunLog, resume: bool = False) -> Run:
         p_step=p_step,
         rng_data=jax.random.key_data(key).tolist(),
         replicated=ts.replicate((params, state, opt_state), devices),
+        paper=paper,
+        left_out=left_out,
         step=step,
         last_saved=last_saved,
     )
@@ -211,12 +373,15 @@ def setup(config: TrainConfig, log: RunLog, resume: bool = False) -> Run:
 
 def check_resumable(meta: dict, config: TrainConfig, per_epoch: int, path: str) -> None:
     """ValueError naming every trajectory option that differs from the checkpoint's run."""
+    from pcjax.config import flag_of
+
     saved = meta.get("config", {}) if isinstance(meta.get("config"), dict) else {}
+    flags = {f.name: flag_of(f) for f in fields(TrainConfig)}
     differ = []
     for name, value in config.trajectory().items():
         before = saved.get(name)
         if _comparable(name, before) != _comparable(name, value):
-            differ.append(f"--{name.replace('_', '-')}: {before!r} -> {value!r}")
+            differ.append(f"{flags[name]}: {before!r} -> {value!r}")
     if meta.get("steps_per_epoch") != per_epoch:
         differ.append(f"steps per epoch: {meta.get('steps_per_epoch')} -> {per_epoch}")
     if differ:
@@ -251,17 +416,37 @@ def _save(run: Run, current_step: int) -> None:
     run.last_saved = checkpoint.save(run.out, params=host_params, state=host_state, opt_state=host_opt, meta=meta)
 
 
-def _finish_step(run: Run, done_step: int, metrics, sums: dict) -> None:
-    """Check, report and log the metrics of step `done_step` (1-based); add them to the epoch's sums."""
+@functools.cache
+def _finite_check():
+    """Pmapped (params, state) -> per-device bool: every float finite (the update of a finite gradient can still
+    overflow, e.g. with a huge learning rate)."""
+    import jax
+    import jax.numpy as jnp
+
+    def finite(tree):
+        return jnp.stack(
+            [jnp.isfinite(x).all() for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)]
+        ).all()
+
+    return jax.pmap(finite)
+
+
+def _finish_step(run: Run, done_step: int, metrics, model_finite, sums: dict) -> None:
+    """Check, report and log the metrics of step `done_step` (1-based); add them to the epoch's sums.
+    model_finite: the step's `_finite_check` of the updated params and state."""
     from pcjax import train_step as ts
 
     metrics = {k: float(v) for k, v in ts.unreplicate(metrics).items()}
     epoch_of, in_epoch = (done_step - 1) // run.per_epoch, (done_step - 1) % run.per_epoch + 1
+    where = f"at step {done_step} (epoch {epoch_of + 1}, batch {in_epoch} of {run.per_epoch}); the step was discarded"
+    last_good = f"Last good checkpoint: {run.last_saved or 'none'}"
     if metrics["finite"] != 1.0:
         raise NonFiniteLoss(
-            f"non-finite loss ({metrics['loss']}) or gradient (norm {metrics['grad_norm']}) at step {done_step} "
-            f"(epoch {epoch_of + 1}, batch {in_epoch} of {run.per_epoch}); the step was discarded. "
-            f"Last good checkpoint: {run.last_saved or 'none'}"
+            f"non-finite loss ({metrics['loss']}) or gradient (norm {metrics['grad_norm']}) {where}. {last_good}"
+        )
+    if not bool(ts.unreplicate(model_finite)):
+        raise NonFiniteLoss(
+            f"non-finite parameters after the update {where} (is the learning rate too large?). {last_good}"
         )
     note = f"epoch {epoch_of + 1}/{run.config.epochs} | loss {metrics['loss']:.3f} acc30 {metrics['acc30']:.3f}"
     run.rate = run.progress.update(done_step * run.config.bs, note=note)
@@ -274,8 +459,36 @@ def _finish_step(run: Run, done_step: int, metrics, sums: dict) -> None:
     sums["count"] = sums.get("count", 0) + 1
 
 
+def _stop_requested(run: Run) -> bool:
+    """Whether a signal asked the run to stop. With several processes: whether any process got one, asked every
+    MULTI_PROCESS_STOP_EVERY steps and at epoch ends (all processes ask at the same steps and stop together)."""
+    if run.process_count == 1:
+        return run.stop.signum is not None
+    if run.step % MULTI_PROCESS_STOP_EVERY and run.step % run.per_epoch:
+        return False
+    import numpy as np
+    from jax.experimental import multihost_utils
+
+    signums = multihost_utils.process_allgather(np.int32(run.stop.signum or 0))
+    run.stop.signum = run.stop.signum or int(np.max(signums)) or None
+    return run.stop.signum is not None
+
+
+def _settle(run: Run, pending) -> None:
+    """Wait for the steps already dispatched (the replicated state and the pending step's outputs), so that no
+    device computation still runs while an error unwinds and Python shuts down (a crash at exit otherwise)."""
+    import jax
+
+    with contextlib.suppress(Exception):  # a failed device computation must not hide the error being raised
+        jax.block_until_ready((run.replicated, pending))
+
+
 def train_epoch(run: Run) -> dict:
-    """Steps from run.step to the end of its epoch (or to total_steps). Returns the sums of the step metrics."""
+    """Steps from run.step to the end of its epoch (or to total_steps). Returns the sums of the step metrics.
+
+    A signal (run.stop) stops the loop after the current step: that step is checked, checkpointed and logged, then
+    Interrupted is raised. Any error first waits for the dispatched steps (`_settle`).
+    """
     from pcjax import train_step as ts
     from pcjax.data import loader
 
@@ -294,38 +507,65 @@ def train_epoch(run: Run) -> dict:
         workers=config.workers,
         process_index=run.process_index,
         process_count=run.process_count,
+        skip_bad=config.skip_bad,
     )
-    with batches:
-        # Metrics are read one step late, so the host prepares batch n+1 while the devices run step n.
-        # The step whose metrics are checked last is always the one a checkpoint or validation will see.
-        pending = None
-        for batch in batches:
-            device_batch = ts.device_batch(batch, len(run.devices), flip=config.flip, rotate=bool(config.rot))
-            *new_replicated, metrics = run.p_step(*run.replicated, device_batch)
-            run.replicated = tuple(new_replicated)
-            if pending is not None:
-                _finish_step(run, *pending, sums)
-            run.step += 1
-            pending = (run.step, metrics)
-            saving = config.save_every and run.step % config.save_every == 0
-            if saving or run.step >= run.total_steps or run.step % run.per_epoch == 0:
-                _finish_step(run, *pending, sums)
-                pending = None
-                if saving:
-                    _save(run, run.step)
-            if run.step >= run.total_steps:
-                break
+    # Metrics are read one step late, so the host prepares batch n+1 while the devices run step n.
+    # The step whose metrics are checked last is always the one a checkpoint or validation will see.
+    pending = None
+    try:
+        with batches, run.stop.deferring():
+            for batch in batches:
+                device_batch = ts.device_batch(batch, len(run.devices), flip=config.flip, rotate=bool(config.rot))
+                *new_replicated, metrics = run.p_step(*run.replicated, device_batch)
+                run.replicated = tuple(new_replicated)
+                if pending is not None:
+                    _finish_step(run, *pending, sums)
+                run.step += 1
+                pending = (run.step, metrics, _finite_check()(run.replicated[:2]))
+                saving = config.save_every and run.step % config.save_every == 0
+                stopping = _stop_requested(run)
+                if saving or stopping or run.step >= run.total_steps or run.step % run.per_epoch == 0:
+                    _finish_step(run, *pending, sums)
+                    pending = None
+                    if saving or stopping:
+                        _save(run, run.step)
+                if stopping:
+                    where = f"stopped after step {run.step} of {run.total_steps}"
+                    raise Interrupted(
+                        run.stop.signum, f"{where}, checkpoint {run.last_saved}" if run.is_main else where
+                    )
+                if run.step >= run.total_steps:
+                    break
+    except BaseException:
+        _settle(run, pending)
+        raise
+    finally:
+        _count_replaced(run, batches.stats)
     return sums
 
 
+def _count_replaced(run: Run, stats: dict) -> None:
+    """Add an epoch's loader stats (skip_bad: samples replaced, their images) to the run's; log the new ones."""
+    new_paths = set(stats["bad_paths"]) - run.bad_paths
+    run.replaced += stats["skipped"]
+    run.bad_paths |= new_paths
+    if new_paths:
+        shown = ", ".join(sorted(new_paths)[:3]) + (", …" if len(new_paths) > 3 else "")
+        run.log.info(f"--skip-bad: {len(new_paths)} training images failed to decode, their samples replaced: {shown}")
+
+
 def end_of_epoch(run: Run, sums: dict) -> None:
-    """After a whole epoch: validate (process 0), log the epoch record and checkpoint."""
+    """After a whole epoch: checkpoint, then validate (process 0) and log the epoch record. The checkpoint comes
+    first, so that a failed validation loses no training."""
     count = sums.pop("count", 0)
     if run.step % run.per_epoch or not count:
         return
+    _save(run, run.step)
     epoch = run.step // run.per_epoch
     entry = {"kind": "epoch", "step": run.step, "epoch": epoch, "images_per_s": run.rate}
     entry.update({f"train_{k}": v / count for k, v in sums.items()})
+    if run.config.skip_bad:
+        entry["replaced_samples"] = run.replaced
     if run.is_main and run.config.eval:
         params, state = run.host_model()
         summary = evaluation.evaluate(
@@ -345,7 +585,6 @@ def end_of_epoch(run: Run, sums: dict) -> None:
             f"{format_duration(time.perf_counter() - run.start_time)} elapsed"
         )
     run.log.record(entry)
-    _save(run, run.step)
 
 
 # ------------------------------------------------------------------------------------------------- the end
@@ -403,7 +642,11 @@ def final_report(run: Run, params, state) -> None:
         f"chance: uniformly random rotations have acc30 = (θ - sin θ)/π at θ = 30° = {chance:.4f} "
         f"and mederr {chance_median:.1f}°"
     )
-    reference = evaluation.paper_rows(evaluation.read_paper_tables(), run.dataset.paper_key)
+    if config.skip_bad:
+        result["left_out"] = {**run.left_out, "train_samples_replaced": run.replaced}
+        result["bad_images"] = sorted(run.bad_paths)
+        log.info(f"--skip-bad: rows left out {run.left_out}, training samples replaced {run.replaced}")
+    reference = evaluation.paper_rows(run.paper, run.dataset.paper_key)
     if reference and len(summaries) == 1:
         log.info(
             "\nside by side with the paper:\n" + evaluation.side_by_side(next(iter(summaries.values())), reference)
@@ -415,13 +658,16 @@ def final_report(run: Run, params, state) -> None:
 
 def train(config: TrainConfig, log: RunLog, resume: bool = False) -> int:
     """Run training to config.epochs (or config.steps), from the newest checkpoint with `resume`; returns 0.
-    Raises NonFiniteLoss, ValueError, OSError."""
-    run = setup(config, log, resume)
-    total_images = run.total_steps * config.bs
-    run.progress = Progress(
-        total_images, label="training", every_s=config.log_every, skip_first=True, enabled=run.is_main
-    )
-    while run.step < run.total_steps:
-        end_of_epoch(run, train_epoch(run))
-    finish(run)
+    Raises NonFiniteLoss, Interrupted (SIGTERM / SIGINT), ValueError, OSError."""
+    stop = StopSignals()
+    with stop.installed():
+        run = setup(config, log, resume)
+        run.stop = stop
+        total_images = run.total_steps * config.bs
+        run.progress = Progress(
+            total_images, label="training", every_s=config.log_every, skip_first=True, enabled=run.is_main
+        )
+        while run.step < run.total_steps:
+            end_of_epoch(run, train_epoch(run))
+        finish(run)
     return 0

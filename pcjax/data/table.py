@@ -108,6 +108,12 @@ def rows_take(table, indices):
     return {name: table[name][indices] for name in COLUMNS}
 
 
+def concat(parts):
+    """One table of the rows of `parts` (an iterable of one or more tables), in order."""
+    parts = list(parts)
+    return {name: np.concatenate([part[name] for part in parts]) for name in COLUMNS}
+
+
 def angles_of(table):
     """(N, 3) float64 degrees [azimuth, elevation, inplane_rotation]."""
     return np.stack([table[name].astype(np.float64) for name in ANGLE_COLUMNS], axis=1)
