@@ -252,7 +252,9 @@ class Recording:
         try:
             yield from self.reader.iter_messages(topics, log_time_order=True)
         except Exception as err:  # any failure inside a chunk: corrupt data (zstd, CRC, record layout)
-            raise RecordingCut(f"corrupt record near byte {self.file.tell()} of {self.size}: {err!r}") from err
+            raise RecordingCut(
+                f"the recording is corrupt near byte {self.file.tell()} of {self.size}: {err!r}"
+            ) from err
 
     def _streamed_batches(self, topics):
         """Lists of (schema, channel, message) in file order, one per chunk (or per loose message)."""
@@ -497,8 +499,8 @@ def boxes_parser(schema_name: str, message_encoding: str):
 class MessageParser:
     """Parses messages of the image and boxes topics into FrameMessage / Detections; raises MessageError."""
 
-    def __init__(self, image_topics, boxes_topic):
-        self.image_topics, self.boxes_topic = set(image_topics), boxes_topic
+    def __init__(self, image_topics):
+        self.image_topics = set(image_topics)
         self.ros = Ros2DecoderFactory()
         self.counts = Counter()
 
@@ -592,7 +594,7 @@ class BoxMatcher:
         horizon = now - 2 * self.delay_ns
         while self.recent and self.recent[0].position.log_time < horizon:
             self.recent.popleft()
-        kept = [d for d in self.detections if flush is False and d.position.log_time >= horizon]
+        kept = [d for d in self.detections if not flush and d.position.log_time >= horizon]
         self.unmatched += len(self.detections) - len(kept)
         self.detections = kept
 
@@ -680,7 +682,7 @@ def read_frames(
 ) -> Iterator[Frame]:
     """Frames of the image topics in log-time order, decoded, with their boxes (the whole image without a boxes
     topic). Skipped messages and a cut go into `report` (and to on_skip(MessageError)); a cut ends the frames."""
-    parse = MessageParser(image_topics, boxes_topic)
+    parse = MessageParser(image_topics)
     matcher = BoxMatcher(round(max_skew_ms * 1e6), round(box_delay_ms * 1e6))
     topics = [*image_topics, *([boxes_topic] if boxes_topic else [])]
     last = None
@@ -694,7 +696,7 @@ def read_frames(
         for frame, found in pairs:
             try:
                 image = frame.pixels()
-            except ValueError as err:
+            except (ValueError, cv2.error) as err:
                 skip(MessageError(frame.position, "undecodable image", str(err)))
                 continue
             found, dropped = valid_boxes(whole_frame(frame, image) if boxes_topic is None else found, image.shape)
@@ -953,14 +955,20 @@ def annotate_recording(
                     report.frames += 1
                     report.objects += len(angles)
                     if progress is not None:
-                        estimate = (
-                            total if total is not None else round(report.frames / max(recording.fraction_read(), 1e-9))
-                        )
-                        progress(report.frames, max(estimate, report.frames))
+                        progress(report.frames, frames_expected(report.frames, total, recording.fraction_read()))
+                if progress is not None:
+                    progress(report.frames, report.frames)
             finally:
                 writer.add_metadata("pcjax.run", run_metadata(report, source, image_topics, boxes_topic, max_skew_ms))
                 writer.add_metadata("pcjax.skipped", report.skipped_metadata())
     return report
+
+
+def frames_expected(done: int, total: int | None, fraction_read: float) -> int:
+    """Progress total while frames are still coming: the image messages of the summary, else `done` scaled up by
+    the fraction of the file read; always more than `done`."""
+    estimate = total if total is not None else round(done / max(fraction_read, 1e-9))
+    return max(estimate, done + 1)
 
 
 def run_metadata(report: RunReport, source, image_topics, boxes_topic, max_skew_ms) -> dict:
@@ -1017,7 +1025,7 @@ def main(argv=None) -> int:
     metadata = {
         "pcjax.weights": {
             **weights_meta,
-            "source": os.path.abspath(info["source"]),
+            "path": os.path.abspath(info["source"]),
             "arch": info["arch"],
             "image_size": image_size,
         },

@@ -319,26 +319,37 @@ def _xywh_box(x, y, w, h):
     return [x, y, x + w, y + h]
 
 
-def test_a_recording_cut_inside_a_chunk_keeps_the_frames_before_it(weights, tmp_path, capsys):
-    whole, source, out = tmp_path / "whole.mcap", tmp_path / "cut.mcap", tmp_path / "out.mcap"
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [("cut", "the recording ends inside a record at byte"), ("corrupt", "the recording is corrupt near byte")],
+)
+def test_a_recording_cut_or_corrupt_inside_a_chunk_keeps_the_frames_before_it(
+    weights, tmp_path, capsys, damage, message
+):
+    whole, source, out = tmp_path / "whole.mcap", tmp_path / "damaged.mcap", tmp_path / "out.mcap"
     write_foxglove_protobuf(whole, image_messages(24), chunk_size=8000)
     with open(whole, "rb") as f:
         chunks = make_reader(f).get_summary().chunk_indexes
     assert len(chunks) >= 4
     cut_chunk = chunks[len(chunks) // 2]
-    data = whole.read_bytes()
-    source.write_bytes(data[: cut_chunk.chunk_start_offset + cut_chunk.chunk_length // 2])
+    data = bytearray(whole.read_bytes())
+    middle = cut_chunk.chunk_start_offset + cut_chunk.chunk_length // 2
+    if damage == "cut":
+        source.write_bytes(data[:middle])
+    else:  # the index is intact, the chunk's compressed bytes are not
+        data[middle : middle + 64] = bytes(64)
+        source.write_bytes(data)
     status = mcap_io.main(["--weights", weights[0], "--mcap", str(source), "--image-topic", IMAGE_TOPIC,
                            "--out", str(out), "--batch-size", "4"])  # fmt: skip
     assert status == mcap_io.EXIT_CUT
     stderr = capsys.readouterr().err
-    assert "input cut: the recording ends inside a record at byte" in stderr
+    assert f"input cut: {message}" in stderr
     assert f"the last message read was {IMAGE_TOPIC} message" in stderr and "foxglove.CompressedImage" in stderr
     messages, metadata, summary = read_output(out)  # a finished, indexed file
     before = [t for t in (stamp(k) for k in range(24)) if t < cut_chunk.message_start_time]
     assert [m.log_time for _, m, _ in messages[mcap_io.VIEWPOINTS_TOPIC]] == before
     assert summary.statistics.message_count == 2 * len(before)
-    assert metadata["pcjax.run"]["cut"].startswith("the recording ends inside a record")
+    assert metadata["pcjax.run"]["cut"].startswith(message)
     assert metadata["pcjax.run"]["exit_code"] == str(mcap_io.EXIT_CUT)
     assert json.loads(metadata["pcjax.weights"]["image_size"]) == 32 and metadata["pcjax.weights"]["arch"] == "resnet18"
     assert "--image-topic /camera/image" in metadata["pcjax.command"]["argv"]
