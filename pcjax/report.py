@@ -252,9 +252,13 @@ def error_against_azimuth(path: str, gt_azimuth_deg, errors_deg, bin_deg: float 
     save_figure_png(fig, path)
 
 
+EXACT_TSNE_MAX = 2000  # objects up to which t-SNE runs exactly (O(N²) memory), beyond: Barnes-Hut
+
+
 def tsne_plot(path: str, features, gt_azimuth_deg, *, bin_deg: float = 15.0, seed: int = 0, title: str = "") -> None:
     """PNG: t-SNE of encoder features (N, D) coloured by ground-truth azimuth bin, as the reference's script (PCA to
-    50 dimensions first, perplexity 40 or less for small sets). Needs scikit-learn (`pip install 'pcjax[tsne]'`)."""
+    50 dimensions first, perplexity 40 or less for small sets). ValueError when the features are all equal.
+    Needs scikit-learn (`pip install 'pcjax[tsne]'`)."""
     from sklearn.decomposition import PCA
     from sklearn.manifold import TSNE
 
@@ -263,10 +267,14 @@ def tsne_plot(path: str, features, gt_azimuth_deg, *, bin_deg: float = 15.0, see
     count = len(features)
     if count < 3:
         raise ValueError(f"t-SNE needs at least 3 objects, got {count}")
+    if not np.isfinite(features).all() or np.ptp(features, axis=0).max() == 0.0:
+        raise ValueError("t-SNE: the encoder features are all equal (or not finite), there is nothing to embed")
     components = min(50, count, features.shape[1])
     reduced = PCA(n_components=components, random_state=seed).fit_transform(features)
     perplexity = min(40.0, (count - 1) / 3.0)
-    embedded = TSNE(n_components=2, perplexity=perplexity, init="pca", random_state=seed).fit_transform(reduced)
+    method = "exact" if count <= EXACT_TSNE_MAX else "barnes_hut"
+    tsne = TSNE(n_components=2, perplexity=perplexity, init="pca", method=method, random_state=seed)
+    embedded = tsne.fit_transform(reduced)
     bins = np.floor(np.mod(np.asarray(gt_azimuth_deg, np.float64), 360.0) / bin_deg)
     fig, ax = plt.subplots(figsize=(8, 6))
     points = ax.scatter(embedded[:, 0], embedded[:, 1], c=bins * bin_deg, cmap="hsv", vmin=0, vmax=360, s=6, alpha=0.6)

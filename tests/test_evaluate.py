@@ -155,8 +155,10 @@ def test_detections_crop_the_matched_box_and_an_unmatched_object_counts_180(caps
 
 
 @pytest.mark.skipif(not __import__("importlib").util.find_spec("sklearn"), reason="scikit-learn not installed")
-def test_tsne_plot(capsys, dataset, weights, tmp_path):
-    assert run_eval(capsys, weights, dataset, tmp_path / "out", "--tsne")[0] == 0
+def test_tsne_plot(capsys, dataset, tmp_path):
+    params, state = model.init(jax.random.key(4), "resnet18")  # reference init: features that differ
+    model.save(tmp_path / "w.safetensors", params, state, metadata={"image_size": str(SIZE)})
+    assert run_eval(capsys, tmp_path / "w.safetensors", dataset, tmp_path / "out", "--tsne")[0] == 0
     assert (tmp_path / "out" / "tsne.png").stat().st_size > 0
 
 

@@ -29,7 +29,8 @@ def test_predict_objects_aggregates_the_crop_and_its_mirror():
     got = inference.predict_objects(params, state, image, boxes, image_size=32, flip_aggregation=True)
     plain = inference.predict_objects(params, state, image, boxes, image_size=32)
     assert not plain["mirrored"].any()
-    mirrors = np.stack([preprocess_crop(image[:, ::-1], [80 - r, u, 80 - l, d], size=32) for l, u, r, d in boxes])
+    mirrored_boxes = [[80 - right, upper, 80 - left, lower] for left, upper, right, lower in boxes]
+    mirrors = np.stack([preprocess_crop(image[:, ::-1], box, size=32) for box in mirrored_boxes])
     mirror_angles, mirror_confidence = inference.predict_crops(params, state, mirrors, batch_size=4)
     want = inference.aggregate_flip(plain["angles"], plain["confidence"], mirror_angles, mirror_confidence)
     np.testing.assert_allclose(got["angles"], want[0], atol=1e-3)
