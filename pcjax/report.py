@@ -203,7 +203,8 @@ def report_content(summary, *, paper_classes=(), paper=None, class_groups=None, 
 
 
 def _grid(count: int, columns: int = 5):
-    return max(1, math.ceil(count / columns)), min(count, columns)
+    """(rows, columns) of a grid of subplots for `count` panels (at least one, left empty when count is 0)."""
+    return max(1, math.ceil(count / columns)), max(1, min(count, columns))
 
 
 def azimuth_histograms(path: str, azimuth_errors_deg, class_names, order, bin_deg: float = 10.0) -> None:
