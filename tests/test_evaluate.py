@@ -343,3 +343,12 @@ def test_bad_numbers_are_refused_at_parse_time(option):
     with pytest.raises(SystemExit) as exit_info:
         evaluate["parse_args"](["--weights", "w", "--dataset", "synthetic", *option])
     assert exit_info.value.code == 2
+
+
+def test_detections_that_miss_every_object_give_180_everywhere(capsys, dataset, weights, tmp_path):
+    path = tmp_path / "far.json"
+    path.write_text(json.dumps([{"file_name": "images/000000.jpg", "bbox": [46, 46, 1, 1], "score": 1.0}]))
+    out = tmp_path / "out"
+    assert run_eval(capsys, weights, dataset, out, "--boxes", path, "--classes", "mug")[0] == 0
+    result = json.loads((out / "eval.json").read_text())
+    assert result["summary"]["global"]["mederr"] == 180.0 and result["detection"]["acc_d50"] == 0.0
