@@ -149,12 +149,12 @@ def main(argv=None) -> int:
     except (ValueError, FileExistsError, OSError) as error:
         log.error(str(error))
         return 1
-    except training.Interrupted as stop:
-        log.error(f"{stop}; continue with --resume")
-        return stop.exit_code
-    except KeyboardInterrupt:  # before the run's handlers are in place
-        log.error("SIGINT: stopped; continue with --resume")
-        return 130
+    except (training.Interrupted, KeyboardInterrupt) as stop:  # KeyboardInterrupt: before the handlers are in place
+        from pcjax import checkpoint
+
+        newest = checkpoint.latest(config.run_folder) or "none yet"
+        log.error(f"{str(stop) or 'SIGINT: stopped'}; newest checkpoint {newest}; continue with --resume")
+        return stop.exit_code if isinstance(stop, training.Interrupted) else 130
     finally:
         log.close()
 

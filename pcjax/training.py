@@ -87,8 +87,8 @@ class StopSignals:
 
     @contextlib.contextmanager
     def deferring(self):
-        """A signal during the block waits for the loop to stop at a step boundary; one that the loop did not act
-        on raises Interrupted when the block ends."""
+        """A signal during the block waits: for the loop to stop at a step boundary, or (one not acted on) for the
+        block to end, which then raises Interrupted."""
         self._deferred = True
         try:
             yield
@@ -523,17 +523,17 @@ def train_epoch(run: Run) -> dict:
                 run.step += 1
                 pending = (run.step, metrics, _finite_check()(run.replicated[:2]))
                 saving = config.save_every and run.step % config.save_every == 0
-                stopping = _stop_requested(run)
-                if saving or stopping or run.step >= run.total_steps or run.step % run.per_epoch == 0:
+                if saving or run.step >= run.total_steps or run.step % run.per_epoch == 0:
                     _finish_step(run, *pending, sums)
                     pending = None
-                    if saving or stopping:
+                    if saving:
                         _save(run, run.step)
-                if stopping:
-                    where = f"stopped after step {run.step} of {run.total_steps}"
-                    raise Interrupted(
-                        run.stop.signum, f"{where}, checkpoint {run.last_saved}" if run.is_main else where
-                    )
+                if _stop_requested(run):  # after the waits above, so that a signal during them counts here
+                    if pending is not None:
+                        _finish_step(run, *pending, sums)
+                        pending = None
+                    _save(run, run.step)
+                    raise Interrupted(run.stop.signum, f"stopped after step {run.step} of {run.total_steps}")
                 if run.step >= run.total_steps:
                     break
     except BaseException:
@@ -560,7 +560,8 @@ def end_of_epoch(run: Run, sums: dict) -> None:
     count = sums.pop("count", 0)
     if run.step % run.per_epoch or not count:
         return
-    _save(run, run.step)
+    with run.stop.deferring():
+        _save(run, run.step)
     epoch = run.step // run.per_epoch
     entry = {"kind": "epoch", "step": run.step, "epoch": epoch, "images_per_s": run.rate}
     entry.update({f"train_{k}": v / count for k, v in sums.items()})
@@ -594,7 +595,8 @@ def finish(run: Run) -> None:
     """Last checkpoint, weights file, curves and (process 0, unless --no-eval) the final report."""
     from pcjax import model
 
-    _save(run, run.step)
+    with run.stop.deferring():
+        _save(run, run.step)
     run.log.info(f"training done: {run.step} steps in {format_duration(time.perf_counter() - run.start_time)}")
     if not run.is_main:
         return

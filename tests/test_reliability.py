@@ -306,7 +306,7 @@ def test_sigterm_finishes_the_step_checkpoints_it_and_stops_with_143(tmp_path, m
     with run.stop.installed(), pytest.raises(training.Interrupted) as info:
         training.train_epoch(run)
     assert info.value.exit_code == 143 and run.step == 2
-    assert str(info.value) == f"SIGTERM: stopped after step 2 of 8, checkpoint {run.last_saved}"
+    assert str(info.value) == "SIGTERM: stopped after step 2 of 8"
     params, _, _, meta = checkpoint.load(run.last_saved)
     assert meta["step"] == 2 and params["head"]["w"].tolist() == [2.0, 2.0]
     run.log.close()

@@ -56,15 +56,15 @@ def step_records(out):
     return records(out, "step")
 
 
-def kill_after_step(process, out, step, timeout_s=600):
-    """Poll `out`/metrics.jsonl until `step` is recorded, then SIGKILL the process (a run dying mid-epoch)."""
+def kill_after_step(process, out, step, timeout_s=600, sig=signal.SIGKILL):
+    """Poll `out`/metrics.jsonl until `step` is recorded, then send `sig` (default SIGKILL: a run dying mid-epoch)."""
     deadline = time.monotonic() + timeout_s
     while process.poll() is None and time.monotonic() < deadline:
         if any(r["step"] >= step for r in step_records(out)):
-            os.kill(process.pid, signal.SIGKILL)
+            os.kill(process.pid, sig)
             break
         time.sleep(0.02)
-    return process.wait(timeout=60)
+    return process.wait(timeout=600)
 
 
 def load_latest(out):
@@ -92,13 +92,7 @@ def test_killed_run_resumes_to_the_same_parameters(dataset, env, reference_run, 
     want_meta, got_meta = (checkpoint.read_meta(checkpoint.latest(o)) for o in (reference_out, tmp_path / "run"))
     assert got_meta["step"] == want_meta["step"] == TOTAL_STEPS
     assert (got_meta["epoch"], got_meta["step_in_epoch"]) == (1, TOTAL_STEPS - per_epoch)
-    from safetensors.numpy import load_file
-
-    want = load_file(os.path.join(checkpoint.latest(reference_out), checkpoint.ARRAYS))
-    got = load_file(os.path.join(checkpoint.latest(tmp_path / "run"), checkpoint.ARRAYS))
-    assert got.keys() == want.keys() and any(k.startswith("opt") for k in want)
-    for key in want:  # params, batch-norm state and Adam moments: bit for bit
-        np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+    assert_same_final_checkpoint(tmp_path / "run", reference_out)
     # the resumed log holds each step once (the killed run's steps past its checkpoint were dropped)
     steps = step_records(tmp_path / "run")
     assert [r["step"] for r in steps] == list(range(1, TOTAL_STEPS + 1))
@@ -153,6 +147,122 @@ def test_demo_path_reports_seen_and_unseen_classes_and_evaluate_reads_its_weight
         assert row["acc30"] == pytest.approx(final[name]["acc30"])
         assert row["mederr"] == pytest.approx(final[name]["mederr"], abs=1e-3)
     assert (eval_out / "eval.png").stat().st_size > 0
+
+
+def assert_same_final_checkpoint(out, reference_out):
+    """The newest checkpoints of the two runs hold the same params, batch-norm state and Adam moments, bit for bit."""
+    from safetensors.numpy import load_file
+
+    want = load_file(os.path.join(checkpoint.latest(reference_out), checkpoint.ARRAYS))
+    got = load_file(os.path.join(checkpoint.latest(out), checkpoint.ARRAYS))
+    assert got.keys() == want.keys() and any(k.startswith("opt") for k in want)
+    for key in want:
+        np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+
+
+@pytest.mark.slow
+def test_sigterm_checkpoints_the_current_step_exits_143_and_resume_finishes_bit_identically(
+    dataset, env, reference_run, tmp_path
+):
+    out = tmp_path / "run"
+    args = ["--data-root", dataset, *TINY, "--no-eval", "--out", str(out)]
+    victim = launch(args, env, tmp_path / "term.log")
+    assert kill_after_step(victim, out, 4, sig=signal.SIGTERM) == 143, (tmp_path / "term.log").read_text()
+    console = (tmp_path / "term.log").read_text()
+    stopped = checkpoint.read_meta(checkpoint.latest(out))["step"]
+    assert max(r["step"] for r in step_records(out)) == stopped >= 4  # the steps done are all checkpointed
+    assert f"error: SIGTERM: stopped after step {stopped} of {TOTAL_STEPS}; newest checkpoint " in console
+    assert console.strip().endswith("; continue with --resume") and "Traceback" not in console
+
+    resumed = launch([*args, "--resume"], env, tmp_path / "resumed.log")
+    assert resumed.wait(timeout=600) == 0, (tmp_path / "resumed.log").read_text()
+    assert [r["step"] for r in step_records(out)] == list(range(1, TOTAL_STEPS + 1))
+    assert_same_final_checkpoint(out, reference_run[0])
+
+
+def _spoil(dataset, tmp_path, *, undecodable=(), outside=()):
+    """A copy of `dataset` (its table and images) with the images of the training rows `undecodable` (indices among
+    the train rows) replaced by a PNG whose header reads but whose data does not decode, and the boxes of the
+    training rows `outside` widened past the image."""
+    import shutil
+    import struct
+    import zlib
+
+    from pcjax.data import table as tables
+
+    root = tmp_path / "spoiled"
+    shutil.copytree(dataset, root)
+    table = tables.read_table(root / "annotations.csv")
+    train_rows = np.flatnonzero(table["set"] == "train")
+    header = struct.pack(">IIBBBBB", 48, 48, 8, 2, 0, 0, 0)
+    chunk = struct.pack(">I", len(header)) + b"IHDR" + header + struct.pack(">I", zlib.crc32(b"IHDR" + header))
+    for k in undecodable:
+        (root / table["im_path"][train_rows[k]]).write_bytes(b"\x89PNG\r\n\x1a\n" + chunk + b"not image data" * 9)
+    for k in outside:
+        table["right"][train_rows[k]] = 60.0
+    tables.write_table(root / "annotations.csv", table)
+    return str(root), [str(root / table["im_path"][train_rows[k]]) for k in undecodable]
+
+
+@pytest.mark.slow
+def test_an_undecodable_training_image_is_a_one_line_error_and_exit_1(dataset, env, reference_run, tmp_path):
+    root, (bad,) = _spoil(dataset, tmp_path, undecodable=[0])
+    process = launch(["--data-root", root, *TINY, "--no-eval", "--out", str(tmp_path / "run")], env, tmp_path / "log")
+    assert process.wait(timeout=600) == 1, (tmp_path / "log").read_text()  # not 139: no crash at exit
+    console = (tmp_path / "log").read_text()
+    assert console.strip().endswith(f"error: cannot decode image: {bad}") and "Traceback" not in console
+    assert not list(tmp_path.glob("core*")) and not list(REPO.glob("core*"))
+
+
+@pytest.mark.slow
+def test_skip_bad_trains_around_bad_rows_and_counts_them(dataset, env, reference_run, tmp_path):
+    root, (bad,) = _spoil(dataset, tmp_path, undecodable=[0], outside=[1])
+    out = tmp_path / "run"
+    args = ["--data-root", root, *TINY, "--epochs", "1", "--no-eval", "--skip-bad", "--out", str(out)]
+    process = launch(args, env, tmp_path / "log")
+    assert process.wait(timeout=600) == 0, (tmp_path / "log").read_text()
+    console = (tmp_path / "log").read_text()
+    assert "--skip-bad: left out 1 training rows (box outside image 1)" in console
+    assert f"--skip-bad: 1 training images failed to decode, their samples replaced: {bad}" in console
+    assert records(out, "epoch")[-1]["replaced_samples"] >= 1
+
+
+@pytest.mark.slow
+def test_parameters_that_overflow_in_the_update_stop_the_run_with_exit_3(dataset, env, reference_run, tmp_path):
+    # lr 1e39 is a finite float but infinite in the float32 optimiser state: the first update makes the weights
+    # infinite while its loss and gradient were finite. The rates live in the optimiser state: the same program.
+    out = tmp_path / "run"
+    args = ["--data-root", dataset, *TINY, "--no-eval", "--out", str(out), "--lr", "1e39", "--lr-feat", "1e39"]
+    process = launch([*args, "--steps", "1"], env, tmp_path / "log")
+    assert process.wait(timeout=600) == 3, (tmp_path / "log").read_text()
+    assert "non-finite parameters after the update at step 1 " in (tmp_path / "log").read_text()
+    assert checkpoint.latest(out) is None and not (out / "weights.safetensors").exists()
+
+
+@pytest.fixture
+def tiny_disk(tmp_path):
+    """A 2 MB tmpfs (needs root and mount; else the test is skipped), unmounted afterwards."""
+    import subprocess
+
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mount)], capture_output=True).returncode:
+        pytest.skip("cannot mount a tmpfs here")
+    yield mount
+    subprocess.run(["umount", str(mount)], check=True)
+
+
+@pytest.mark.slow
+def test_a_full_disk_names_the_checkpoint_and_its_size_and_keeps_the_logs_whole(dataset, env, reference_run, tiny_disk):
+    out = tiny_disk / "run"
+    process = launch(["--data-root", dataset, *TINY, "--no-eval", "--out", str(out)], env, tiny_disk.parent / "log")
+    assert process.wait(timeout=600) == 1, (tiny_disk.parent / "log").read_text()
+    console = (tiny_disk.parent / "log").read_text()
+    error = console.strip().splitlines()[-1]
+    assert error.startswith(f"error: {out}/checkpoints/step-000000003: no space left on device (writing ")
+    assert " MB, " in error and error.endswith(" free)") and "Traceback" not in console
+    assert [r["step"] for r in records(out, "step")] == [1, 2, 3]  # whole lines, nothing torn
+    assert not os.listdir(out / "checkpoints")
 
 
 def test_chance_level_is_the_volume_of_a_30_degree_ball_in_so3():
