@@ -14,8 +14,15 @@ import time
 VERIFY_TOLERANCE = 1e-4
 
 
+class _OneLineErrors(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line (no usage dump), exit status 2."""
+
+    def error(self, message):
+        self.exit(2, f"error: {message}\n")
+
+
 def _parser():
-    parser = argparse.ArgumentParser(prog="python -m convert", description=__doc__.split("\n\n")[1])
+    parser = _OneLineErrors(prog="python -m convert", description=__doc__.split("\n\n")[1])
     parser.add_argument("src", help="torch checkpoint (.pth/.pth.tar) or pcjax weights file (.safetensors)")
     parser.add_argument("dst", help="output: .safetensors for a torch SRC, a torch file for a safetensors SRC")
     parser.add_argument(
@@ -85,9 +92,13 @@ def main(argv=None) -> int:
 
     start = time.perf_counter()
     reverse = is_safetensors(args.src)
-    if reverse == args.dst.endswith(".safetensors"):
-        wanted = "a torch file name (.pth)" if reverse else "a .safetensors file name"
-        parser.error(f"{args.src} is a {'pcjax weights' if reverse else 'torch'} file, so DST must be {wanted}")
+    if not reverse and args.src.endswith(".safetensors"):
+        found = os.path.isfile(args.src)
+        parser.error(f"{args.src}: {'not a readable safetensors file (no valid header)' if found else 'no such file'}")
+    if reverse and args.dst.endswith(".safetensors"):
+        parser.error(f"{args.src} is a safetensors file, so DST must be a torch file name (.pth)")
+    if not reverse and not args.dst.endswith(".safetensors"):
+        parser.error(f"{args.src} is read as a torch checkpoint, so DST must be a .safetensors file name")
     try:
         params, state, torch_parts = (_to_torch if reverse else _to_weights)(args, start)
     except ConversionError as err:

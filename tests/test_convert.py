@@ -460,3 +460,27 @@ def test_command_line_refuses_a_mismatched_destination(files, tmp_path, capsys):
     with pytest.raises(SystemExit) as info:
         main([str(files["torchvision"]), str(tmp_path / "out.pth")])
     assert info.value.code == 2 and ".safetensors" in capsys.readouterr().err
+
+
+def test_a_broken_or_foreign_safetensors_file_is_never_called_a_torch_file(tmp_path, capsys):
+    from safetensors.numpy import save_file
+
+    foreign = tmp_path / "foreign.safetensors"
+    save_file({"a": np.zeros(3, np.float32)}, str(foreign))
+    (tmp_path / "truncated.safetensors").write_bytes(foreign.read_bytes()[:20])
+    (tmp_path / "garbage.safetensors").write_bytes(b"hello, this is not a weights file")
+    for name in ("truncated", "garbage"):
+        for dst in ("out.pth", "out.safetensors"):
+            with pytest.raises(SystemExit) as info:
+                main([str(tmp_path / f"{name}.safetensors"), str(tmp_path / dst)])
+            err = capsys.readouterr().err
+            assert info.value.code == 2 and f"{name}.safetensors: not a readable safetensors file" in err
+            assert "torch" not in err and err.count("\n") == 1, err
+    with pytest.raises(SystemExit):
+        main([str(foreign), str(tmp_path / "out.safetensors")])
+    err = capsys.readouterr().err
+    assert "foreign.safetensors is a safetensors file, so DST must be a torch file name (.pth)" in err
+    assert "pcjax weights" not in err
+    assert main([str(foreign), str(tmp_path / "out.pth")]) == 2
+    assert "foreign.safetensors: expected top-level keys 'params' and 'state'" in capsys.readouterr().err
+    assert not list(tmp_path.glob("out.*"))
