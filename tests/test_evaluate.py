@@ -13,7 +13,7 @@ import jax
 import numpy as np
 import pytest
 
-from pcjax import evaluation, model
+from pcjax import evaluation, model, protocols
 from pcjax.data import preprocess_crop, synthetic
 from pcjax.data import table as tables
 
@@ -149,9 +149,9 @@ def test_detections_crop_the_matched_box_and_an_unmatched_object_counts_180(caps
     got = np.stack([predicted["pred_azimuth"], predicted["pred_elevation"], predicted["pred_inplane"]], 1)[1:]
     np.testing.assert_allclose(got, want, atol=1e-3)
     assert "| Acc_D0.5 |" in (out / "report.md").read_text()
-    assert out.name == "out" and evaluate["default_out"](
-        "runs/w.safetensors", "pix3d", "val", True, str(path)
-    ).endswith("eval-pix3d-val-flip-detections")
+    assert out.name == "out" and protocols.default_out("runs/w.safetensors", "pix3d", "val", True, str(path)).endswith(
+        "eval-pix3d-val-flip-detections"
+    )
 
 
 @pytest.mark.skipif(not __import__("importlib").util.find_spec("sklearn"), reason="scikit-learn not installed")
@@ -352,3 +352,11 @@ def test_detections_that_miss_every_object_give_180_everywhere(capsys, dataset, 
     assert run_eval(capsys, weights, dataset, out, "--boxes", path, "--classes", "mug")[0] == 0
     result = json.loads((out / "eval.json").read_text())
     assert result["summary"]["global"]["mederr"] == 180.0 and result["detection"]["acc_d50"] == 0.0
+
+
+def test_mcap_option_runs_the_mcap_command(capsys, weights, tmp_path):
+    not_mcap = tmp_path / "in.mcap"
+    not_mcap.write_bytes(b"this is not a recording")
+    args = ["--weights", str(weights), "--mcap", str(not_mcap), "--image-topic", "/cam", "--out", str(tmp_path / "o")]
+    assert evaluate["main"](args) == 1
+    assert "not an MCAP file" in capsys.readouterr().err and not (tmp_path / "o").exists()
