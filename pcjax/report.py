@@ -12,7 +12,7 @@ from pcjax.files import atomic_write_bytes, save_figure_png
 from pcjax.runlog import read_jsonl
 
 
-def _pyplot():
+def pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
@@ -24,7 +24,7 @@ def _pyplot():
 def bar_chart(path: str, summaries: dict, title: str, paper: dict | None = None) -> None:
     """PNG with per-class Acc30 and MedErr (degrees) bars for each summary (e.g. seen / unseen), paper bars if
     given ({row name: {class: {"acc30", "mederr"}}})."""
-    plt = _pyplot()
+    plt = pyplot()
     classes = [c for s in summaries.values() for c in s["classes"]] + ["mean"]
     x = np.arange(len(classes))
     series = {}
@@ -50,7 +50,7 @@ def bar_chart(path: str, summaries: dict, title: str, paper: dict | None = None)
 
 def plot_curves(metrics_path: str, png_path: str) -> None:
     """Training loss and Acc30 per step, validation Acc30 and MedErr (degrees) per epoch, from metrics.jsonl -> PNG."""
-    plt = _pyplot()
+    plt = pyplot()
     records = read_jsonl(metrics_path)
     steps = [r for r in records if r.get("kind") == "step"]
     epochs = [r for r in records if r.get("kind") == "epoch"]
@@ -210,7 +210,7 @@ def _grid(count: int, columns: int = 5):
 def azimuth_histograms(path: str, azimuth_errors_deg, class_names, order, bin_deg: float = 10.0) -> None:
     """PNG: one histogram of the azimuth error (degrees, [0, 180]) per class, in `order` (the paper's
     supplementary figure), fraction of the class's objects per bin."""
-    plt = _pyplot()
+    plt = pyplot()
     names = np.asarray(class_names).astype(str)
     errors = np.asarray(azimuth_errors_deg, np.float64)
     classes = [c for c in order if c in set(names.tolist())]
@@ -233,7 +233,7 @@ def azimuth_histograms(path: str, azimuth_errors_deg, class_names, order, bin_de
 def error_against_azimuth(path: str, gt_azimuth_deg, errors_deg, bin_deg: float = 15.0) -> None:
     """PNG: rotation error (degrees) of every object against its ground-truth azimuth, with the median per
     azimuth bin."""
-    plt = _pyplot()
+    plt = pyplot()
     azimuth = np.mod(np.asarray(gt_azimuth_deg, np.float64), 360.0)
     errors = np.asarray(errors_deg, np.float64)
     fig, ax = plt.subplots(figsize=(8, 4))
@@ -263,7 +263,7 @@ def tsne_plot(path: str, features, gt_azimuth_deg, *, bin_deg: float = 15.0, see
     from sklearn.decomposition import PCA
     from sklearn.manifold import TSNE
 
-    plt = _pyplot()
+    plt = pyplot()
     features = np.asarray(features, np.float64)
     count = len(features)
     if count < 3:

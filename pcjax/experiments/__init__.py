@@ -1,0 +1,1 @@
+"""Experiments on the built-in synthetic benchmark (python -m pcjax.experiments.<name>)."""

@@ -1,0 +1,213 @@
+"""The paper's loss ablation (its Table 5) repeated on the built-in synthetic benchmark, over several seeds.
+
+    python -m pcjax.experiments.ablation --out runs/ablation            # 6 variants x 3 seeds
+    python -m pcjax.experiments.ablation --out runs/ablation --quick    # 1 seed, fewer steps
+
+Every variant trains from the same recipe (the demo's, `pcjax.config.RECIPES["demo"]`, or --recipe) on the same
+data for the same number of steps, and is evaluated on the seen and the unseen (held-out) classes. Runs go to
+OUT/runs/<variant>-seed<k>/ (each a normal training run folder: logs, curves.png, eval.json); an interrupted
+ablation started again continues the unfinished run from its newest checkpoint and skips the finished ones.
+Writes OUT/ablation.md (seen and unseen Acc30 / MedErr, mean ± standard deviation over seeds, beside the
+paper's Table 5), OUT/ablation.json, OUT/ablation.png (bars with error bars) and OUT/curves.png (every run's
+validation Acc30 per epoch).
+"""
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+from pcjax import config as configs
+
+# variant name -> (TrainConfig changes, the paper's Table 5 row or None)
+VARIANTS = {
+    "angle only": ({"pose_nce": 0.0}, "angle loss only"),
+    "angle + InfoNCE": ({"info_nce": True}, "angle + InfoNCE"),
+    "angle + PoseNCE linear": ({"weighting": "linear"}, "angle + PoseNCE linear"),
+    "angle + PoseNCE sqrt": ({"weighting": "sqrt"}, "angle + PoseNCE sqrt"),
+    "angle + PoseNCE square": ({"weighting": "square"}, "angle + PoseNCE square"),
+    "PoseNCE linear, no flip / rotation": ({"flip": False, "rot": 0.0}, None),
+}
+GROUPS = ("seen", "unseen")
+
+
+def run_name(variant: str, seed: int) -> str:
+    """Folder name of one run: "angle-poseNCE-linear-seed0"-style, filesystem-safe."""
+    safe = "".join(c if c.isalnum() else "-" for c in variant.lower())
+    return "-".join(part for part in safe.split("-") if part) + f"-seed{seed}"
+
+
+def run_configs(base: configs.TrainConfig, out: str, seeds: int) -> list:
+    """[(variant, seed, TrainConfig)] of the whole ablation, in the order they run (seed-major, so a partial
+    ablation has every variant at the first seed)."""
+    plan = []
+    for seed in range(seeds):
+        for variant, (changes, _) in VARIANTS.items():
+            folder = os.path.join(out, "runs", run_name(variant, seed))
+            plan.append((variant, seed, dataclasses.replace(base, seed=seed, out=folder, **changes)))
+    return plan
+
+
+def is_finished(config: configs.TrainConfig) -> bool:
+    """A run is finished once its final evaluation (eval.json) is written."""
+    return os.path.isfile(os.path.join(config.run_folder, "eval.json"))
+
+
+def run_results(config: configs.TrainConfig) -> dict:
+    """{group: {"acc30", "mederr"}} (class means) of a finished run."""
+    with open(os.path.join(config.run_folder, "eval.json")) as f:
+        groups = json.load(f)["groups"]
+    return {g: {k: groups[g]["summary"]["mean"][k] for k in ("acc30", "mederr")} for g in GROUPS if g in groups}
+
+
+def aggregate(results: dict) -> dict:
+    """{variant: [per-seed results]} -> {variant: {group: {metric: (mean, std, n)}}} (std with ddof 1; 0 for n=1)."""
+    table = {}
+    for variant, runs in results.items():
+        table[variant] = {}
+        for group in GROUPS:
+            for metric in ("acc30", "mederr"):
+                values = np.array([r[group][metric] for r in runs if group in r], np.float64)
+                if values.size:
+                    std = float(values.std(ddof=1)) if values.size > 1 else 0.0
+                    table[variant].setdefault(group, {})[metric] = (float(values.mean()), std, int(values.size))
+    return table
+
+
+def markdown(table: dict, paper: dict, heading: str) -> str:
+    """The ablation table: our seen/unseen Acc30 and MedErr (mean ± std over seeds) beside the paper's Table 5."""
+    columns = paper.get("columns", [])
+    lines = [
+        heading,
+        "",
+        "| variant | seeds | seen Acc30 | seen MedErr (°) | unseen Acc30 | unseen MedErr (°) | "
+        + " | ".join(f"paper {c.replace('_', ' ')}" for c in columns)
+        + " |",
+        "|" + " --- |" * (6 + len(columns)),
+    ]
+    for variant, groups in table.items():
+        cells = []
+        seeds = max((v[2] for g in groups.values() for v in g.values()), default=0)
+        for group in GROUPS:
+            for metric, spec in (("acc30", ".3f"), ("mederr", ".1f")):
+                mean, std, _ = groups.get(group, {}).get(metric, (float("nan"), float("nan"), 0))
+                cells.append(f"{mean:{spec}} ± {std:{spec}}")
+        row = paper.get(VARIANTS[variant][1] or "", [None] * len(columns))
+        cells += ["–" if v is None else f"{v:g}" for v in row]
+        lines.append(f"| {variant} | {seeds} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def bar_plot(path: str, table: dict) -> None:
+    """Seen and unseen Acc30 per variant, mean with standard-deviation error bars -> PNG."""
+    from pcjax.files import save_figure_png
+    from pcjax.report import pyplot
+
+    plt = pyplot()
+    names = list(table)
+    x = np.arange(len(names))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    for ax, metric, label in ((axes[0], "acc30", "Acc30 (class mean)"), (axes[1], "mederr", "MedErr (°)")):
+        for k, group in enumerate(GROUPS):
+            stats = [table[n].get(group, {}).get(metric, (np.nan, np.nan, 0)) for n in names]
+            ax.bar(x + (k - 0.5) * 0.38, [s[0] for s in stats], 0.38, yerr=[s[1] for s in stats], capsize=3,
+                   label=f"{group} classes")  # fmt: skip
+        ax.set_xticks(x, names, rotation=30, ha="right", fontsize=8)
+        ax.set_ylabel(label)
+        ax.legend(fontsize=8)
+    fig.suptitle("loss ablation on the synthetic benchmark (mean ± std over seeds)")
+    fig.tight_layout()
+    save_figure_png(fig, path)
+
+
+def curves_plot(path: str, plan: list) -> None:
+    """Validation Acc30 (class mean) per epoch of every finished run, one colour per variant -> PNG."""
+    from pcjax.files import save_figure_png
+    from pcjax.report import pyplot
+    from pcjax.runlog import read_jsonl
+
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    colours = {variant: f"C{k}" for k, variant in enumerate(VARIANTS)}
+    for variant, seed, config in plan:
+        epochs = [r for r in read_jsonl(os.path.join(config.run_folder, "metrics.jsonl")) if r.get("kind") == "epoch"]
+        if epochs:
+            ax.plot([r["epoch"] for r in epochs], [r.get("val_acc30", np.nan) for r in epochs], "o-",
+                    color=colours[variant], alpha=0.7, label=variant if seed == 0 else None)  # fmt: skip
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("val Acc30 (class mean, seen + unseen)")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    save_figure_png(fig, path)
+
+
+def run_ablation(base: configs.TrainConfig, out: str, seeds: int, say=print) -> dict:
+    """Train every unfinished run of the plan (resuming an interrupted one), then write the table and plots.
+    Returns the aggregated table."""
+    from pcjax import evaluation, training
+    from pcjax.files import atomic_write_bytes, atomic_write_json
+    from pcjax.runlog import RunLog, format_duration
+
+    plan = run_configs(base, out, seeds)
+    started = time.perf_counter()
+    for k, (variant, seed, config) in enumerate(plan, start=1):
+        if is_finished(config):
+            continue
+        say(f"[{k}/{len(plan)}] {variant}, seed {seed} -> {config.run_folder}")
+        log = RunLog(config.run_folder, True)
+        try:
+            training.train(config, log, resume=True)
+        finally:
+            log.close()
+        say(f"  {format_duration(time.perf_counter() - started)} elapsed")
+    results = {}
+    for variant, _, config in plan:
+        results.setdefault(variant, []).append(run_results(config))
+    table = aggregate(results)
+    paper = evaluation.read_paper_tables().get("ablation_loss", {})
+    heading = (
+        f"Synthetic benchmark, {base.arch} at {base.image_size} px, {base.epochs} epochs"
+        + (f" ({base.steps} steps)" if base.steps else "")
+        + f", {seeds} seed(s) per variant; paper: Pascal3D+ and Pix3D (Table 5)."
+    )
+    text = markdown(table, paper, heading)
+    atomic_write_bytes(os.path.join(out, "ablation.md"), text.encode())
+    atomic_write_json(
+        os.path.join(out, "ablation.json"), {"table": table, "results": results, "config": base.as_dict()}
+    )
+    bar_plot(os.path.join(out, "ablation.png"), table)
+    curves_plot(os.path.join(out, "curves.png"), plan)
+    say(text)
+    return table
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m pcjax.experiments.ablation", description=__doc__.split("\n")[0])
+    parser.add_argument("--out", default=os.path.join("runs", "ablation"), help="ablation folder")
+    parser.add_argument("--recipe", default="demo", choices=sorted(configs.RECIPES), help="base recipe")
+    parser.add_argument("--seeds", type=int, help="seeds per variant (default 3; --quick: 1)")
+    parser.add_argument("--epochs", type=int, help="epochs of every run (default: the recipe's)")
+    parser.add_argument("--quick", action="store_true", help="1 seed and 2 epochs: a check that it all runs")
+    args = parser.parse_args(argv)
+    seeds = args.seeds or (1 if args.quick else 3)
+    epochs = args.epochs or (2 if args.quick else None)
+    base = configs.RECIPES[args.recipe]
+    if epochs:
+        base = dataclasses.replace(base, epochs=epochs, lr_step=min(base.lr_step or epochs, epochs))
+    if seeds < 1:
+        parser.error("--seeds must be >= 1")
+    try:
+        run_ablation(base, args.out, seeds)
+    except (ValueError, OSError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,56 @@
+"""The ablation harness: plan, resume (finished runs are skipped), mean ± std over seeds, the table and plots.
+
+Training is replaced by a stub that writes the eval.json a real run writes, so this checks the bookkeeping; the
+learning itself is checked by tests/test_learning.py.
+"""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from pcjax import training
+from pcjax.config import RECIPES
+from pcjax.experiments import ablation
+
+
+def fake_train(calls):
+    def train(config, log, resume=False):
+        calls.append((config.run_folder, resume))
+        score = 0.1 * config.seed + (0.5 if config.pose_nce else 0.2)
+        groups = {g: {"summary": {"mean": {"acc30": score, "mederr": 100 * (1 - score)}}} for g in ("seen", "unseen")}
+        os.makedirs(config.run_folder, exist_ok=True)
+        with open(os.path.join(config.run_folder, "eval.json"), "w") as f:
+            json.dump({"groups": groups}, f)
+        return 0
+
+    return train
+
+
+def test_every_variant_and_seed_runs_once_and_a_restart_skips_finished_runs(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(training, "train", fake_train(calls))
+    table = ablation.run_ablation(RECIPES["demo"], str(tmp_path), seeds=2, say=lambda text: None)
+    assert len(calls) == 2 * len(ablation.VARIANTS) and all(resume for _, resume in calls)
+    assert len({folder for folder, _ in calls}) == len(calls)
+    mean, std, n = table["angle only"]["unseen"]["acc30"]
+    assert (mean, n) == (pytest.approx(0.25), 2) and std == pytest.approx(np.std([0.2, 0.3], ddof=1))
+    text = (tmp_path / "ablation.md").read_text()
+    assert "| angle + PoseNCE linear | 2 | 0.550 ± 0.071 |" in text and "0.85 | 9.6 | 0.62 | 29.3 |" in text
+    assert (tmp_path / "ablation.png").stat().st_size > 0 and (tmp_path / "curves.png").stat().st_size > 0
+    os.remove(os.path.join(calls[3][0], "eval.json"))  # an unfinished run: the restart trains only that one
+    calls.clear()
+    ablation.run_ablation(RECIPES["demo"], str(tmp_path), seeds=2, say=lambda text: None)
+    assert len(calls) == 1
+
+
+def test_variants_change_only_what_they_name():
+    plan = ablation.run_configs(RECIPES["demo"], "out", seeds=1)
+    changed = {
+        variant: {k for k, v in c.as_dict().items() if v != RECIPES["demo"].as_dict()[k]} for variant, _, c in plan
+    }
+    assert changed["angle only"] == {"pose_nce", "out"}
+    assert changed["angle + InfoNCE"] == {"info_nce", "out"}
+    assert changed["angle + PoseNCE sqrt"] == {"weighting", "out"}
+    assert changed["PoseNCE linear, no flip / rotation"] == {"flip", "rot", "out"}
