@@ -127,7 +127,8 @@ def _run_entries(out: str) -> list:
     found = [name for name in entries if name not in LOG_FILES]
     if "metrics.jsonl" in entries:
         try:
-            stepped = any(r.get("kind") == "step" for r in read_jsonl(os.path.join(out, "metrics.jsonl")))
+            logged = read_jsonl(os.path.join(out, "metrics.jsonl"), warn=lambda message: None)  # --resume reports it
+            stepped = any(r.get("kind") == "step" for r in logged)
         except ValueError:
             stepped = True
         found += ["metrics.jsonl"] if stepped else []
