@@ -16,7 +16,7 @@ $(VENV)/.dev: $(VENV)/.base
 
 .PHONY: demo test test-fast test-explore lint bench
 demo: $(VENV)/.base
-	$(PY) train.py
+	$(PY) train.py --demo --overwrite
 
 lint: $(VENV)/.dev
 	$(VENV)/bin/ruff check .

@@ -53,33 +53,6 @@ def _int_metadata(meta: dict, key: str, path) -> int | None:
         raise ValueError(f"{path}: metadata {key!r} is not an integer: {meta[key]!r}") from None
 
 
-# ------------------------------------------------------------------------------------------------ image checks
-
-
-def check_images(rows, data_root) -> dict:
-    """Image problems of `rows` found from the image headers (each image read once), by the rule of
-    tables.validate_images (whose messages number the rows of the table it is given, here a selection):
-    {"unreadable": (N,) bool (missing or unreadable image), "outside": (N,) bool (box not inside its image: left,
-    upper >= 0, right <= width, lower <= height), "messages": {row index: text naming the image and the object}}."""
-    count = tables.num_rows(rows)
-    unreadable, outside, messages = np.zeros(count, bool), np.zeros(count, bool), {}
-    sizes = {}
-    for k, (im_path, box) in enumerate(zip(rows["im_path"].tolist(), tables.boxes_of(rows), strict=True)):
-        if im_path not in sizes:
-            sizes[im_path] = tables.image_size(os.path.join(data_root, im_path))
-        where = f"{im_path} object {int(rows['object'][k])}"
-        if sizes[im_path] is None:
-            unreadable[k] = True
-            messages[k] = f"{where}: image {os.path.join(data_root, im_path)!r} is missing or unreadable"
-            continue
-        height, width = sizes[im_path]
-        left, upper, right, lower = box
-        if left < 0 or upper < 0 or right > width or lower > height:
-            outside[k] = True
-            messages[k] = f"{where}: box ({left:g}, {upper:g}, {right:g}, {lower:g}) outside the {width}x{height} image"
-    return {"unreadable": unreadable, "outside": outside, "messages": messages}
-
-
 # ------------------------------------------------------------------------------------------------ predicting
 
 

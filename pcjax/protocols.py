@@ -92,21 +92,20 @@ def select_rows(args, entry, table, table_path):
 def leave_out_bad_rows(args, rows, root, table_path):
     """Startup image checks (headers only) -> (rows kept, {"outside_boxes": n, "bad_images": [paths],
     "bad_image_objects": n}); ValueError naming the table and the first bad object unless the option allows."""
-    from pcjax import evaluation
     from pcjax.data import table as tables
 
-    checks = evaluation.check_images(rows, root)
-    outside, unreadable, messages = checks["outside"], checks["unreadable"], checks["messages"]
+    check = tables.check_images(rows, root, table_path)
+    unreadable, outside = check.reasons == "missing_image", check.reasons == "box_outside_image"
     total = tables.num_rows(rows)
-    first = lambda mask: messages[int(mask.argmax())]
+    first = lambda mask: check.message(int(mask.argmax()))
     if unreadable.any() and not args.skip_bad:
         raise ValueError(
-            f"{table_path}: {first(unreadable)}; {int(unreadable.sum())} of {total} objects have a "
+            f"{first(unreadable)}; {int(unreadable.sum())} of {total} objects have a "
             "missing or unreadable image (--skip-bad leaves them out)"
         )
     if outside.any() and not args.drop_outside_boxes:
         raise ValueError(
-            f"{table_path}: {first(outside)}; {int(outside.sum())} of {total} boxes are not inside "
+            f"{first(outside)}; {int(outside.sum())} of {total} boxes are not inside "
             "their image (--drop-outside-boxes leaves them out)"
         )
     left_out = {

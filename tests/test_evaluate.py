@@ -262,7 +262,7 @@ def test_a_box_outside_its_image_is_named_and_can_be_dropped(capsys, copy, weigh
     tables.write_table(copy / "annotations.csv", table)
     code, _, err = run_eval(capsys, weights, copy, tmp_path / "out")
     one_line_error(
-        code, err, "annotations.csv", str(table["im_path"][0]), "outside the 48x48 image", "--drop-outside-boxes"
+        code, err, "annotations.csv", str(table["im_path"][0]), "of width 48 and height 48", "--drop-outside-boxes"
     )
     assert run_eval(capsys, weights, copy, tmp_path / "out", "--drop-outside-boxes")[0] == 0
     result = json.loads((tmp_path / "out" / "eval.json").read_text())

@@ -551,12 +551,17 @@ IMAGE_REASONS = ("missing_image", "box_outside_image")
 
 
 class ImageCheck(NamedTuple):
-    """Result of `check_images`: usable (N,) bool mask, problems (one message per bad row, in row order) and
-    counts {reason of IMAGE_REASONS: bad rows}."""
+    """Result of `check_images`: usable (N,) bool mask, problems (one message per bad row, in row order),
+    counts {reason of IMAGE_REASONS: bad rows} and reasons (N,) str (the row's reason, "" when usable)."""
 
     usable: np.ndarray
     problems: list
     counts: dict
+    reasons: np.ndarray
+
+    def message(self, index: int) -> str:
+        """The problem message of bad row `index`."""
+        return self.problems[int(np.searchsorted(np.flatnonzero(~self.usable), index))]
 
 
 def _image_problems(table, root, where):
@@ -600,5 +605,7 @@ def check_images(table, root, path="<table>") -> ImageCheck:
     found = _image_problems(table, root, lambda index: f"{path}: image {names[index]!r} object {objects[index]}")
     usable = np.ones(num_rows(table), dtype=bool)
     usable[[index for index, _, _ in found]] = False
-    counts = {reason: sum(1 for _, r, _ in found if r == reason) for reason in IMAGE_REASONS}
-    return ImageCheck(usable, [message for _, _, message in found], counts)
+    reasons = np.full(num_rows(table), "", dtype=f"<U{max(map(len, IMAGE_REASONS))}")
+    reasons[[index for index, _, _ in found]] = [reason for _, reason, _ in found]
+    counts = {reason: int((reasons == reason).sum()) for reason in IMAGE_REASONS}
+    return ImageCheck(usable, [message for _, _, message in found], counts, reasons)
