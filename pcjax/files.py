@@ -70,32 +70,51 @@ def _umask() -> int:
     return umask
 
 
-def _default_file_mode() -> int:
+def default_file_mode() -> int:
     """0o666 less the process umask: the mode open() would give a new file."""
     return 0o666 & ~_umask()
 
 
-def atomic_write_bytes(path, data: bytes) -> None:
-    """Write bytes to path via a temporary file in the same folder and a rename: readers never see half a file.
-
-    The file gets the usual mode of a new file (not mkstemp's private 0o600). Raises NoSpaceError on a full disk.
-    """
+@contextlib.contextmanager
+def atomic_stream(path, *, commit_on_error: bool = False):
+    """Context manager yielding a binary file object on a temporary file beside `path`; on leaving, the file is
+    synced and renamed to `path` (readers never see half of it). On an exception the temporary file is deleted and
+    `path` untouched, unless commit_on_error (a stream whose partial content is worth keeping, e.g. a finished
+    recording of the frames before a failure). The file gets the usual mode of a new file."""
     folder = os.path.dirname(os.path.abspath(path))
-    with space_reported(path, len(data)):
-        os.makedirs(folder, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
+    stream = os.fdopen(fd, "wb")
+    committed = False
+
+    def commit():
+        stream.flush()
+        os.fsync(stream.fileno())
+        stream.close()
+        os.replace(tmp, path)
+
+    try:
+        os.fchmod(fd, default_file_mode())
         try:
-            try:
-                os.fchmod(fd, _default_file_mode())
-                write_all(fd, data)
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-            os.replace(tmp, path)
+            yield stream
         except BaseException:
+            if commit_on_error:
+                commit()
+                committed = True
+            raise
+        commit()
+        committed = True
+    finally:
+        if not committed:
+            stream.close()
             if os.path.exists(tmp):
                 os.unlink(tmp)
-            raise
+
+
+def atomic_write_bytes(path, data: bytes) -> None:
+    """Write bytes to path atomically (`atomic_stream`). Raises NoSpaceError on a full disk, naming the file."""
+    with space_reported(path, len(data)), atomic_stream(path) as stream:
+        write_all(stream.fileno(), data)
 
 
 def write_synced(path, data: bytes) -> None:

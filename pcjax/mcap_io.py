@@ -33,7 +33,6 @@ import os
 import shlex
 import struct
 import sys
-import tempfile
 from collections import Counter, deque
 from collections.abc import Callable, Iterable, Iterator
 
@@ -50,7 +49,7 @@ from mcap.writer import Writer
 from pcjax import evaluation, model
 from pcjax.data import preprocess_crop
 from pcjax.drawing import draw_viewpoints, rotation_matrix
-from pcjax.files import _default_file_mode
+from pcjax.files import atomic_stream
 from pcjax.inference import check_boxes, predict_crops
 from pcjax.runlog import Progress
 
@@ -866,32 +865,13 @@ class ViewpointsWriter:
 @contextlib.contextmanager
 def open_output(path):
     """Yields a ViewpointsWriter into a temporary file beside `path`; on leaving, also by an exception, the MCAP is
-    finished (index, summary), synced and renamed to `path`. Only a failure to finish it leaves `path` untouched."""
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
-    stream = os.fdopen(fd, "wb")
-    try:
-        os.fchmod(fd, _default_file_mode())
+    finished (index, summary), synced and renamed to `path` (pcjax.files.atomic_stream)."""
+    with atomic_stream(path, commit_on_error=True) as stream:
         writer = ViewpointsWriter(stream)
-    except BaseException:
-        stream.close()
-        os.unlink(tmp)
-        raise
-    try:
-        yield writer
-    finally:
         try:
+            yield writer
+        finally:
             writer.finish()
-            stream.flush()
-            os.fsync(stream.fileno())
-            stream.close()
-            os.replace(tmp, path)
-        except BaseException:
-            stream.close()
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
 
 
 # ------------------------------------------------------------------------------------------------- the run
