@@ -2,21 +2,25 @@
 
 An image rendered at pose p and transformed by pcjax.data.augment (rotate / hflip) must look like the rendering at
 the label the augmentation returns. Object centred at the principal point = image centre ((S − 1)/2, (S − 1)/2),
-black background, S = 256. Two views "match" when all of:
-  - mask IoU > MIN_IOU (0.93: nearest-neighbour rotation moves edge pixels by up to one pixel, which costs thin
-    parts seen edge-on the most, e.g. an airplane's wings head-on),
-  - no mask pixel of either view lies more than 1 pixel from the other mask (STRAY_PIXELS = 0),
-  - tolerant PSNR > MIN_PSNR_DB (28 dB) over the eroded intersection of the masks, where each pixel's error is its
+black background, S = 256. Two views "match" when both:
+  - no mask pixel of either view lies more than 1 pixel from the other mask (STRAY_PIXELS = 0): nearest-neighbour
+    rotation and rasterisation move edges by up to a pixel, no more. There is no area bar such as IoU on top: a
+    one-pixel edge shift costs IoU in proportion to perimeter/area, so correct labels of thin silhouettes (an
+    airplane head-on, wings ~6 pixels thick) fall to IoU 0.905, below wrong labels of compact ones (up to 0.92),
+  - tolerant PSNR > MIN_PSNR_DB (26 dB) over the eroded intersection of the masks, where each pixel's error is its
     smallest max-channel difference to the other image's 3×3 neighbourhood (so 1-pixel edge shifts are forgiven
-    but a wrong colour, i.e. a wrong face, is not).
-Measured on 1200 random and axis-aligned poses: correct labels give IoU ≥ 0.949 (rotation; ≥ 0.983 flip), 0 stray
-pixels and PSNR ≥ 30.8 dB; a wrong rotation sign, or the flip of an asymmetric shape, gives ≥ 283 stray pixels
-(and IoU ≤ 0.92).
+    but a wrong colour, i.e. a wrong face, is not). A feature about a pixel wide may still show in one view only,
+    as its rasterised coverage depends on its angle to the pixel grid: the worst seen, 27.1 dB, is the 1-pixel strip
+    of fuselage above an airplane's wing root, seen from the side at 65° elevation and rotated by 45°.
+Measured on 10 000 random and axis-aligned poses, 3 000 chosen for such strips and a grid of the values hypothesis
+favours: correct labels give 0 stray pixels and PSNR ≥ 27.1 dB (≥ 30.1 dB on random poses); a wrong rotation sign
+gives ≥ 2041 stray pixels, the flip of an asymmetric shape ≥ 262. A paint order that changed with the in-plane angle
+gave 18.6 to 23.5 dB (the mug examples below).
 """
 
 import cv2
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from pcjax.data import augment
@@ -24,7 +28,6 @@ from pcjax.data.synthetic import MIRROR_SYMMETRIC, SHAPES, render
 
 SIZE = 256
 SCALE = 0.9  # bounding-sphere radius 0.405·SIZE: stays inside the image under any rotation about the centre
-MIN_IOU = 0.93
 STRAY_PIXELS = 0
 MIN_PSNR_DB = 28.0
 ASYMMETRIC = tuple(s for s in SHAPES if s not in MIRROR_SYMMETRIC)
@@ -70,17 +73,16 @@ def _nearest_colour_error(image_a, image_b):
 
 
 def _compare(image_a, mask_a, image_b, mask_b):
-    """dict iou, stray (pixels), psnr (tolerant, dB) between two views."""
-    iou = (mask_a & mask_b).sum() / max((mask_a | mask_b).sum(), 1)
+    """dict stray (pixels), psnr (tolerant, dB) between two views."""
     region = cv2.erode((mask_a & mask_b).astype(np.uint8), _NEIGHBOURHOOD).astype(bool)
     error = np.maximum(_nearest_colour_error(image_a, image_b), _nearest_colour_error(image_b, image_a))
     mse = float((error[region].astype(np.float64) ** 2).mean()) if region.any() else 255.0**2
     psnr = 10.0 * np.log10(255.0**2 / max(mse, 1e-10))
-    return {"iou": float(iou), "stray": _stray(mask_a, mask_b), "psnr": psnr}
+    return {"stray": _stray(mask_a, mask_b), "psnr": psnr}
 
 
 def _matches(metrics):
-    return metrics["iou"] > MIN_IOU and metrics["stray"] <= STRAY_PIXELS and metrics["psnr"] > MIN_PSNR_DB
+    return metrics["stray"] <= STRAY_PIXELS and metrics["psnr"] > MIN_PSNR_DB
 
 
 def _rotated_view(shape, angles, phi):
@@ -95,6 +97,18 @@ def _flipped_view(shape, angles):
 
 @settings(max_examples=30, deadline=None)
 @given(shape=st.sampled_from(SHAPES), angles=poses, phi=st.sampled_from([-15.0, 15.0]) | st.floats(-180.0, 180.0))
+# The mug seen from just below the plane of its rim: the paint order once came from screen boxes, so it changed with
+# the in-plane angle and the coffee (a thin part on top) was painted over the body at some angles only.
+@example(shape="mug", angles=np.array([100.0, 5.0, 0.0]), phi=-15.0)
+@example(shape="mug", angles=np.array([121.6728811579386, 6.384243222387823, 71.13872893903255]), phi=15.0)
+@example(shape="mug", angles=np.array([37.57991017943653, 4.928618713636965, -165.47081575690632]), phi=-15.0)
+# An airplane head-on, its wings edge-on: correct labels that failed the former IoU bar (0.905, 0.918).
+@example(shape="airplane", angles=np.array([180.0, 0.0, 0.0]), phi=45.0)
+@example(shape="airplane", angles=np.array([0.0, 0.0, -180.0]), phi=-135.3273458943694)
+# Seen from the side at 65°: with a part's faces painted most oblique first, its neighbours took the edges of the
+# strip of fuselage above the wing root, thinning it below a pixel in one view only (27.1 dB).
+@example(shape="airplane", angles=np.array([270.0, 65.0, -180.0]), phi=-135.0)
+@example(shape="airplane", angles=np.array([90.0, 65.0, 0.0]), phi=45.0)
 def test_rotated_rendering_matches_rendering_at_inplane_plus_phi(shape, angles, phi):
     image, mask, new_angles = _rotated_view(shape, angles, phi)
     expected_inplane = (angles[2] + phi + 180.0) % 360.0 - 180.0
@@ -117,6 +131,10 @@ def test_rotation_with_the_opposite_sign_does_not_match():
 
 @settings(max_examples=30, deadline=None)
 @given(shape=st.sampled_from(MIRROR_SYMMETRIC), angles=poses)
+# Side views with the fuselage upright: the faces of a part were once painted in index order, so the pixels of an
+# edge two faces share went to the other face in the mirror image, and a 1-pixel face seen edge-on changed colour.
+@example(shape="airplane", angles=np.array([90.0, 30.0, 90.0]))
+@example(shape="airplane", angles=np.array([270.0, 30.0, -90.0]))
 def test_flipped_mirror_symmetric_rendering_matches_rendering_at_flipped_labels(shape, angles):
     image, mask, new_angles = _flipped_view(shape, angles)
     np.testing.assert_allclose(new_angles, [(360.0 - angles[0]) % 360.0, angles[1], -angles[2]], atol=1e-9)

@@ -10,9 +10,12 @@ counter-clockwise (y up), flip y and add the principal point. Pixel coordinates 
 (OpenCV's convention), so the image centre is ((W − 1)/2, (H − 1)/2).
 
 Shapes are unions of convex parts (boxes, prisms, frusta). Within a part, back-face culling leaves faces that never
-overlap; parts are painted in a topological order of "may hide" constraints between parts whose screen boxes overlap,
-each read off a separating plane found when the mesh is built (the part on the camera's side of the plane may hide
-the other, never the reverse). Checked pixel by pixel against a ray caster in tests/test_synthetic.py. Shading is
+overlap, painted most face-on first so that the pixels of an edge they share (which both rasterise) go to the more
+oblique face: a face seen nearly edge-on keeps its whole rasterised outline, about a pixel wide, at any in-plane angle
+and in mirror-image views alike; parts are painted in a topological order of "may hide" constraints between parts whose
+bounding polygons overlap in the image plane before the in-plane rotation (so the order does not depend on the in-plane
+angle), each read off a separating plane found when the mesh is built (the part on the camera's side of the plane may
+hide the other, never the reverse). Checked pixel by pixel against a ray caster in tests/test_synthetic.py. Shading is
 Lambertian with the light fixed in the camera frame before the in-plane rotation, so that it is unchanged by in-plane
 rotation and mirror-symmetric under a flip.
 """
@@ -34,6 +37,9 @@ _SHIFT = 4  # sub-pixel bits of cv2.fillConvexPoly
 _AMBIENT, _DIFFUSE = 0.45, 0.55
 _LIGHT_CAMERA = np.array([0.0, 0.5, 1.0]) / math.sqrt(1.25)  # camera frame (x right, y up, z towards the viewer)
 _EPS = 1e-9
+_OVERLAP_DIRECTIONS = np.array(  # (2, 8) unit directions 22.5° apart: parts' bounding polygons have 16 sides
+    [np.cos(np.arange(8) * math.pi / 8), np.sin(np.arange(8) * math.pi / 8)]
+)
 
 # Colour tints (RGB added to a part's colour) by the dominant axis of a face's outward normal. Mirror-symmetric
 # shapes share one tint for both sides so that their colouring stays symmetric; asymmetric shapes get distinct
@@ -64,8 +70,8 @@ class Mesh:
 
     vertices (V, 3); faces: tuple of int arrays (vertex indices, counter-clockwise seen from outside);
     normals (F, 3) outward unit normals; centres (F, 3) face centroids; colours (F, 3) RGB floats;
-    part_faces: tuple of (start, stop) face ranges per part; part_vertex_starts (P,) first vertex of each part
-    (a part's vertices are contiguous); part_centres (P, 3);
+    part_faces: tuple of (start, stop) face ranges per part; face_parts (F,) each face's part index;
+    part_vertex_starts (P,) first vertex of each part (a part's vertices are contiguous); part_centres (P, 3);
     separators (P, P, 4): plane (n, c) with n·x ≥ c on part p's side and n·x ≤ c on part q's side.
     """
 
@@ -75,6 +81,7 @@ class Mesh:
     centres: np.ndarray
     colours: np.ndarray
     part_faces: tuple
+    face_parts: np.ndarray
     part_vertex_starts: np.ndarray
     part_centres: np.ndarray
     separators: np.ndarray
@@ -105,17 +112,28 @@ def focal_for(size: int, scale: float, distance: float) -> float:
     return scale * FILL_FRACTION * size * math.sqrt(distance * distance - 1.0)
 
 
+def image_plane(points, azimuth_deg: float, elevation_deg: float, *, focal: float, distance: float):
+    """(N, 3) object points -> ((N, 2) image-plane points in pixels (x right, y up) before the in-plane rotation,
+    centred on the principal point; (N,) depths in object units)."""
+    rotation = camera_rotation(azimuth_deg, elevation_deg)
+    centre = camera_centre(azimuth_deg, elevation_deg, distance)
+    camera = (np.asarray(points, dtype=np.float64) - centre) @ rotation.T
+    depth = -camera[:, 2]
+    return focal * camera[:, :2] / depth[:, None], depth
+
+
+def to_pixels(plane_points, inplane_deg: float, principal_point):
+    """(N, 2) image-plane points (x right, y up) -> (N, 2) pixels (x right, y down): rotate by the in-plane angle
+    counter-clockwise, flip y, add the principal point."""
+    c, s = math.cos(math.radians(inplane_deg)), math.sin(math.radians(inplane_deg))
+    return plane_points @ np.array([[c, -s], [-s, -c]]) + np.asarray(principal_point, dtype=np.float64)
+
+
 def project(points, angles_deg, *, focal: float, distance: float, principal_point):
     """(N, 3) object points -> ((N, 2) pixel coordinates (x right, y down), (N,) depths), angles in degrees."""
     azimuth, elevation, inplane = (float(v) for v in angles_deg)
-    rotation = camera_rotation(azimuth, elevation)
-    centre = camera_centre(azimuth, elevation, distance)
-    camera = (np.asarray(points, dtype=np.float64) - centre) @ rotation.T
-    depth = -camera[:, 2]
-    u, v = focal * camera[:, 0] / depth, focal * camera[:, 1] / depth
-    c, s = math.cos(math.radians(inplane)), math.sin(math.radians(inplane))
-    x, y = c * u - s * v, s * u + c * v
-    return np.stack([x + principal_point[0], principal_point[1] - y], axis=1), depth
+    plane, depth = image_plane(points, azimuth, elevation, focal=focal, distance=distance)
+    return to_pixels(plane, inplane, principal_point), depth
 
 
 # ----------------------------------------------------------------------------------------------
@@ -390,6 +408,7 @@ def mesh(shape: str, variant: int = 0) -> Mesh:
         centres=np.array(centres),
         colours=np.array(colours),
         part_faces=tuple(ranges),
+        face_parts=np.repeat(np.arange(count), [stop - start for start, stop in ranges]),
         part_vertex_starts=np.cumsum([0] + [len(p.vertices) for p in parts[:-1]]),
         part_centres=np.array([p.vertices.mean(axis=0) for p in parts]),
         separators=separators,
@@ -400,19 +419,29 @@ def mesh(shape: str, variant: int = 0) -> Mesh:
 # Rendering
 
 
-def paint_order(shape_mesh: Mesh, camera_position, pixels):
-    """Part indices far to near for a camera at `camera_position` (3,), vertices projected to `pixels` (V, 2).
+def _overlapping(shape_mesh: Mesh, plane_points):
+    """(P, P) bool: the parts' bounding polygons overlap, the polygons bounding each part's image-plane vertices
+    (V, 2) between pairs of parallel lines on _OVERLAP_DIRECTIONS (touching counts as overlapping)."""
+    extent = plane_points @ _OVERLAP_DIRECTIONS
+    low = np.minimum.reduceat(extent, shape_mesh.part_vertex_starts, axis=0)
+    high = np.maximum.reduceat(extent, shape_mesh.part_vertex_starts, axis=0)
+    return np.all((low[:, None] <= high[None, :]) & (low[None, :] <= high[:, None]), axis=-1)
 
-    Part p must be painted after part q when their screen bounding boxes overlap and the camera lies strictly on
-    p's side of their separating plane (then p may hide q, never the reverse). The order is a topological sort of
-    these constraints taking the farthest available part first; should the constraints form a cycle (possible in
-    principle with several mutually overlapping parts), the farthest remaining part goes next.
+
+def paint_order(shape_mesh: Mesh, camera_position, plane_points):
+    """Part indices far to near for a camera at `camera_position` (3,), vertices at `plane_points` (V, 2), the
+    image plane before the in-plane rotation (`image_plane`).
+
+    Part p must be painted after part q when their bounding polygons overlap (`_overlapping`) and the camera lies
+    strictly on p's side of their separating plane (then p may hide q, never the reverse). The order is a
+    topological sort of these constraints taking the farthest available part first; should the constraints form a
+    cycle (possible in principle with several mutually overlapping parts), the farthest remaining part goes next.
+    Testing overlap before the in-plane rotation makes the order, like what is visible, independent of the in-plane
+    angle (screen boxes were not: a box overlap that came and went with the angle could close a cycle); the
+    16-sided polygons, tighter than boxes, make the spurious constraints that could close a cycle rare.
     """
     sides = shape_mesh.separators[..., :3] @ camera_position - shape_mesh.separators[..., 3]
-    low = np.minimum.reduceat(pixels, shape_mesh.part_vertex_starts, axis=0)
-    high = np.maximum.reduceat(pixels, shape_mesh.part_vertex_starts, axis=0)
-    overlap = np.all((low[:, None] <= high[None, :]) & (low[None, :] <= high[:, None]), axis=-1)
-    after = (sides > _EPS) & overlap  # after[p, q]: p painted after q
+    after = (sides > _EPS) & _overlapping(shape_mesh, plane_points)  # after[p, q]: p painted after q
     waiting = after.sum(axis=1)
     far_first = np.argsort(-np.linalg.norm(shape_mesh.part_centres - camera_position, axis=1), kind="stable")
     done = np.zeros(len(waiting), dtype=bool)
@@ -424,6 +453,14 @@ def paint_order(shape_mesh: Mesh, camera_position, pixels):
         order.append(part)
         waiting -= after[:, part]
     return order
+
+
+def face_cosines(shape_mesh: Mesh, camera_position):
+    """(F,) cosine of the angle between each face's outward normal and its direction to the camera at
+    `camera_position` (3,): > 0 for faces facing the camera, near 0 seen edge-on. A 3-D quantity, so unchanged by
+    in-plane rotation and equal for mirror-image faces in mirror-image views."""
+    towards = camera_position - shape_mesh.centres
+    return np.einsum("fk,fk->f", shape_mesh.normals, towards) / np.linalg.norm(towards, axis=1)
 
 
 def shaded_colours(shape_mesh: Mesh, azimuth_deg: float, elevation_deg: float):
@@ -464,17 +501,20 @@ def render(
 
     azimuth, elevation = float(angles_deg[0]), float(angles_deg[1])
     focal = focal_for(size, scale, distance)
-    pixels, _ = project(shape_mesh.vertices, angles_deg, focal=focal, distance=distance, principal_point=center)
+    plane, _ = image_plane(shape_mesh.vertices, azimuth, elevation, focal=focal, distance=distance)
+    pixels = to_pixels(plane, float(angles_deg[2]), center)
     fixed = np.round(pixels * (1 << _SHIFT)).astype(np.int32)
 
     position = camera_centre(azimuth, elevation, distance)
-    facing = np.einsum("fk,fk->f", shape_mesh.normals, position - shape_mesh.centres) > _EPS
+    cosines = face_cosines(shape_mesh, position)
+    seen = (cosines > _EPS).tolist()
+    ranked = np.argsort(4.0 * shape_mesh.face_parts - cosines).tolist()  # by part, most face-on first within one
     colours = shaded_colours(shape_mesh, azimuth, elevation).tolist()
 
-    for part in paint_order(shape_mesh, position, pixels):
+    for part in paint_order(shape_mesh, position, plane):
         start, stop = shape_mesh.part_faces[part]
-        for f in range(start, stop):
-            if facing[f]:
+        for f in ranked[start:stop]:
+            if seen[f]:
                 points = fixed[shape_mesh.faces[f]]
                 cv2.fillConvexPoly(image, points, colours[f], lineType=cv2.LINE_8, shift=_SHIFT)
                 cv2.fillConvexPoly(mask, points, 1, lineType=cv2.LINE_8, shift=_SHIFT)
