@@ -25,6 +25,7 @@ from hypothesis import strategies as st
 
 from pcjax.data import augment
 from pcjax.data.synthetic import MIRROR_SYMMETRIC, SHAPES, render
+from tests.support.examples import examples
 
 SIZE = 256
 SCALE = 0.9  # bounding-sphere radius 0.405·SIZE: stays inside the image under any rotation about the centre
@@ -95,7 +96,7 @@ def _flipped_view(shape, angles):
     return (*_split(rgba), new_angles)
 
 
-@settings(max_examples=30, deadline=None)
+@settings(max_examples=examples(30), deadline=None)
 @given(shape=st.sampled_from(SHAPES), angles=poses, phi=st.sampled_from([-15.0, 15.0]) | st.floats(-180.0, 180.0))
 # The mug seen from just below the plane of its rim: the paint order once came from screen boxes, so it changed with
 # the in-plane angle and the coffee (a thin part on top) was painted over the body at some angles only.
@@ -129,7 +130,7 @@ def test_rotation_with_the_opposite_sign_does_not_match():
             assert not _matches(metrics), (shape, angles, phi, metrics)
 
 
-@settings(max_examples=30, deadline=None)
+@settings(max_examples=examples(30), deadline=None)
 @given(shape=st.sampled_from(MIRROR_SYMMETRIC), angles=poses)
 # Side views with the fuselage upright: the faces of a part were once painted in index order, so the pixels of an
 # edge two faces share went to the other face in the mirror image, and a 1-pixel face seen edge-on changed colour.
@@ -142,7 +143,7 @@ def test_flipped_mirror_symmetric_rendering_matches_rendering_at_flipped_labels(
     assert _matches(metrics), (shape, angles, metrics)
 
 
-@settings(max_examples=20, deadline=None)
+@settings(max_examples=examples(20), deadline=None)
 @given(shape=st.sampled_from(ASYMMETRIC), angles=poses)
 def test_flipped_asymmetric_rendering_does_not_match(shape, angles):
     """The flip rule holds only for mirror-symmetric objects: the comparison can tell the mirror image apart."""

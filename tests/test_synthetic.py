@@ -15,6 +15,7 @@ import pcjax
 from pcjax.data import render as rendering
 from pcjax.data import synthetic
 from pcjax.data.table import read_table, validate_images
+from tests.support.examples import examples
 
 PSNR_JPEG_DB = 28.0  # stored JPEG (quality 90, 4:4:4) vs the rendered image; measured ≥ 31 dB
 
@@ -44,7 +45,7 @@ def _design_projection(points, angles_deg, focal, distance, principal_point):
     return np.stack([xy[0] + principal_point[0], principal_point[1] - xy[1]], axis=1)
 
 
-@settings(max_examples=50, deadline=None)
+@settings(max_examples=examples(50), deadline=None)
 @given(
     angles=angles_strategy,
     distance=st.floats(1.5, 20.0),
@@ -76,7 +77,7 @@ def test_projection_is_the_label_rotation_in_perspective():
         np.testing.assert_allclose(pixels, expected, atol=1e-3)  # float32 rotation matrices
 
 
-@settings(max_examples=20, deadline=None)
+@settings(max_examples=examples(20), deadline=None)
 @given(angles=angles_strategy, center=st.tuples(st.floats(20.0, 107.0), st.floats(20.0, 107.0)))
 def test_object_origin_lands_on_the_principal_point(angles, center):
     pixels, _ = rendering.project(np.zeros((1, 3)), angles, focal=200.0, distance=4.0, principal_point=center)
