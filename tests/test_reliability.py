@@ -303,6 +303,7 @@ def test_sigterm_finishes_the_step_checkpoints_it_and_stops_with_143(tmp_path, m
 
     run = fake_run(tmp_path)
     fake_batches(monkeypatch, batches())
+    before = signal.getsignal(signal.SIGTERM)  # whatever the test runner inherited (a background job ignores some)
     with run.stop.installed(), pytest.raises(training.Interrupted) as info:
         training.train_epoch(run)
     assert info.value.exit_code == 143 and run.step == 2
@@ -311,17 +312,18 @@ def test_sigterm_finishes_the_step_checkpoints_it_and_stops_with_143(tmp_path, m
     assert meta["step"] == 2 and params["head"]["w"].tolist() == [2.0, 2.0]
     run.log.close()
     assert [r["step"] for r in runlog.read_jsonl(run.log.metrics_path)] == [1, 2]
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    assert signal.getsignal(signal.SIGTERM) is before  # the previous handler is back
 
 
 def test_a_signal_outside_the_steps_stops_at_once():
     stop = training.StopSignals()
+    before = signal.getsignal(signal.SIGINT)  # default_int_handler, or SIG_IGN in a background job
     with stop.installed(), pytest.raises(training.Interrupted) as info:
         os.kill(os.getpid(), signal.SIGINT)
         for _ in range(1000):  # the handler runs between two bytecodes of the main thread
             pass
     assert info.value.exit_code == 130 and str(info.value) == "SIGINT: stopped"
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is before
 
 
 def test_non_finite_parameters_after_an_update_are_a_failed_step(tmp_path, monkeypatch):
