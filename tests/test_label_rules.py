@@ -6,16 +6,14 @@ black background, S = 256. Two views "match" when both:
   - no mask pixel of either view lies more than 1 pixel from the other mask (STRAY_PIXELS = 0): nearest-neighbour
     rotation and rasterisation move edges by up to a pixel, no more. There is no area bar such as IoU on top: a
     one-pixel edge shift costs IoU in proportion to perimeter/area, so correct labels of thin silhouettes (an
-    airplane head-on, wings ~6 pixels thick) fall to IoU 0.905, below wrong labels of compact ones (up to 0.92),
-  - tolerant PSNR > MIN_PSNR_DB (26 dB) over the eroded intersection of the masks, where each pixel's error is its
+    airplane head-on, wings ~6 pixels thick) fall to IoU 0.905, below wrong labels of compact ones (up to 0.914),
+  - tolerant PSNR > MIN_PSNR_DB (28 dB) over the eroded intersection of the masks, where each pixel's error is its
     smallest max-channel difference to the other image's 3×3 neighbourhood (so 1-pixel edge shifts are forgiven
-    but a wrong colour, i.e. a wrong face, is not). A feature about a pixel wide may still show in one view only,
-    as its rasterised coverage depends on its angle to the pixel grid: the worst seen, 27.1 dB, is the 1-pixel strip
-    of fuselage above an airplane's wing root, seen from the side at 65° elevation and rotated by 45°.
-Measured on 10 000 random and axis-aligned poses, 3 000 chosen for such strips and a grid of the values hypothesis
-favours: correct labels give 0 stray pixels and PSNR ≥ 27.1 dB (≥ 30.1 dB on random poses); a wrong rotation sign
-gives ≥ 2041 stray pixels, the flip of an asymmetric shape ≥ 262. A paint order that changed with the in-plane angle
-gave 18.6 to 23.5 dB (the mug examples below).
+    but a wrong colour, i.e. a wrong face, is not).
+Measured on 10 000 random and axis-aligned poses, 3 000 chosen for faces seen nearly edge-on and a grid of the values
+hypothesis favours (7 200 rotations, 864 flips): correct labels give 0 stray pixels and PSNR ≥ 29.1 dB (a house at 0°
+elevation, the underside of its eaves a pixel wide and shown in one view only); a wrong rotation sign gives ≥ 1879
+stray pixels, the flip of an asymmetric shape ≥ 279. The renderer faults pinned below gave 18.6 to 28.3 dB.
 """
 
 import cv2
@@ -110,6 +108,8 @@ def _flipped_view(shape, angles):
 # strip of fuselage above the wing root, thinning it below a pixel in one view only (27.1 dB).
 @example(shape="airplane", angles=np.array([270.0, 65.0, -180.0]), phi=-135.0)
 @example(shape="airplane", angles=np.array([90.0, 65.0, 0.0]), phi=45.0)
+# From the front at 65°: the hidden root faces of the wings, painted last of their parts, leaked (28.3 dB).
+@example(shape="airplane", angles=np.array([0.0, 65.0, 179.99]), phi=45.0)
 def test_rotated_rendering_matches_rendering_at_inplane_plus_phi(shape, angles, phi):
     image, mask, new_angles = _rotated_view(shape, angles, phi)
     expected_inplane = (angles[2] + phi + 180.0) % 360.0 - 180.0

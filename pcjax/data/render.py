@@ -9,15 +9,16 @@ P = diag(f, f, −1)·[R_cam | −R_cam·C], divide by depth, rotate the 2-D poi
 counter-clockwise (y up), flip y and add the principal point. Pixel coordinates put pixel centres on integers
 (OpenCV's convention), so the image centre is ((W − 1)/2, (H − 1)/2).
 
-Shapes are unions of convex parts (boxes, prisms, frusta). Within a part, back-face culling leaves faces that never
-overlap, painted most face-on first so that the pixels of an edge they share (which both rasterise) go to the more
-oblique face: a face seen nearly edge-on keeps its whole rasterised outline, about a pixel wide, at any in-plane angle
-and in mirror-image views alike; parts are painted in a topological order of "may hide" constraints between parts whose
-bounding polygons overlap in the image plane before the in-plane rotation (so the order does not depend on the in-plane
-angle), each read off a separating plane found when the mesh is built (the part on the camera's side of the plane may
-hide the other, never the reverse). Checked pixel by pixel against a ray caster in tests/test_synthetic.py. Shading is
-Lambertian with the light fixed in the camera frame before the in-plane rotation, so that it is unchanged by in-plane
-rotation and mirror-symmetric under a flip.
+Shapes are unions of convex parts (boxes, prisms, frusta). Faces inside a face of a touching part (a table leg's top, a
+wing's root) are never seen and left out. Within a part, back-face culling leaves faces that never overlap, painted most
+face-on first so that the pixels of an edge they share (which both rasterise) go to the more oblique face: a face seen
+nearly edge-on keeps its whole rasterised outline, about a pixel wide, at any in-plane angle and in mirror-image views
+alike; parts are painted in a topological order of "may hide" constraints between parts whose bounding polygons overlap
+in the image plane before the in-plane rotation (so the order does not depend on the in-plane angle), each read off a
+separating plane found when the mesh is built (the part on the camera's side of the plane may hide the other, never the
+reverse). Checked pixel by pixel against a ray caster in tests/test_synthetic.py. Shading is Lambertian with the light
+fixed in the camera frame before the in-plane rotation, so that it is unchanged by in-plane rotation and
+mirror-symmetric under a flip.
 """
 
 import functools
@@ -66,7 +67,8 @@ class Part:
 
 @dataclass(frozen=True)
 class Mesh:
-    """Renderable union of convex parts, every face array aligned with `faces`.
+    """Renderable union of convex parts, every face array aligned with `faces` (a part's faces that lie inside a face
+    of a touching part, such as a table leg's top, are never seen and left out).
 
     vertices (V, 3); faces: tuple of int arrays (vertex indices, counter-clockwise seen from outside);
     normals (F, 3) outward unit normals; centres (F, 3) face centroids; colours (F, 3) RGB floats;
@@ -358,6 +360,26 @@ def _separator(part_p: Part, part_q: Part, tolerance: float, where: str):
     raise ValueError(f"{where} interpenetrate: no separating plane between the two convex parts")
 
 
+def _contains(corners, outward, points, tolerance: float) -> bool:
+    """True when the convex polygon `corners` (m, 3), counter-clockwise about its unit normal `outward`, contains
+    the (k, 3) points of its plane (boundary included)."""
+    edges = np.roll(corners, -1, axis=0) - corners  # the inside is on the left of every edge
+    return bool(np.all(np.cross(edges[:, None], points[None] - corners[:, None]) @ outward >= -tolerance))
+
+
+def _covered(points, normal, offset: float, others, tolerance: float) -> bool:
+    """True when a face of another convex part covers the face polygon `points` (k, 3) of plane (normal, offset):
+    lies in the same plane, facing it, and contains it. That part touches the face there and hides it from every
+    camera it faces, so painting it could only rasterise slivers along its edges. others: (part, (G, 3) face
+    normals, (G,) offsets) per other part."""
+    for other, other_normals, other_offsets in others:
+        facing = (other_normals @ normal < tolerance - 1.0) & (np.abs(other_offsets + offset) < tolerance)
+        for g in np.flatnonzero(facing):
+            if _contains(other.vertices[list(other.faces[g])], other_normals[g], points, tolerance):
+                return True
+    return False
+
+
 def _variant_stretch(shape: str, variant: int):
     """(3,) per-axis stretch of CAD variant `variant` (1 for variant 0)."""
     if not 0 <= variant < NUM_VARIANTS:
@@ -383,13 +405,17 @@ def mesh(shape: str, variant: int = 0) -> Mesh:
     symmetric = shape in MIRROR_SYMMETRIC
     vertices, faces, normals, centres, colours, ranges = [], [], [], [], [], []
     base = 0
-    for part in parts:
-        part_normals, _ = _face_planes(part.vertices, part.faces)
+    planes = [(part, *_face_planes(part.vertices, part.faces)) for part in parts]
+    for part, part_normals, part_offsets in planes:
         start = len(faces)
-        for face, normal in zip(part.faces, part_normals, strict=True):
+        others = [plane for plane in planes if plane[0] is not part]
+        for face, normal, offset in zip(part.faces, part_normals, part_offsets, strict=True):
+            points = part.vertices[list(face)]
+            if _covered(points, normal, offset, others, tolerance=1e-7):
+                continue
             faces.append(np.array(face, dtype=np.intp) + base)
             normals.append(normal)
-            centres.append(part.vertices[list(face)].mean(axis=0))
+            centres.append(points.mean(axis=0))
             colours.append(np.clip(np.array(part.colour) + _TINTS[_tint_key(normal, symmetric)], 0.0, 255.0))
         ranges.append((start, len(faces)))
         vertices.append(part.vertices)
