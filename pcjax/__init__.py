@@ -1,9 +1,19 @@
 """pcjax: PoseContrast class-agnostic 3D viewpoint estimation as pure JAX functions.
 
 Submodules load on first use, so `import pcjax` stays light (no OpenCV or torch until needed).
+
+Importing pcjax makes two process-wide settings before JAX starts its backend, each only where the user left it
+unset (pcjax.platform has the details): on a CPU-only JAX, XLA_FLAGS gets the flag that sends convolutions to XLA's
+own kernels rather than YNNPACK's (faster here; any XLA_FLAGS of the user's, even an empty one, is kept as it is),
+and JAX's persistent compilation cache goes to ~/.cache/pcjax/jax (PCJAX_COMPILATION_CACHE=DIR moves it, =0 turns
+it off; JAX_COMPILATION_CACHE_DIR of the user's wins).
 """
 
 import importlib
+
+from pcjax import platform as _platform
+
+_platform.configure()
 
 _FUNCTIONS = {
     "euler_to_matrix": "geometry",
@@ -33,6 +43,7 @@ _MODULES = (
     "report",
     "runlog",
     "training",
+    "platform",
 )
 
 __all__ = [*_FUNCTIONS, *_MODULES]

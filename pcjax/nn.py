@@ -21,24 +21,85 @@ def conv2d_init(key, in_channels: int, out_channels: int, kernel_size: int):
     return {"weight": weight}, {}
 
 
+CONV_IMPLS = ("xla", "dot", "patches")
 # XLA's CPU convolution is pathologically slow when the output map is tiny (2x2 maps of a ResNet's last stages at
 # 32-64 px inputs: ~15x slower than 3x3 maps); there an explicit patches + matmul is several times faster.
 _PATCHES_MAX_OUTPUT_PIXELS = 4
 
 
-def conv2d(x, weight, *, stride: int = 1, padding: int = 0):
-    """x: (N, H, W, C_in), weight: (kH, kW, C_in, C_out) -> (N, H', W', C_out); zero padding on each side as torch."""
+def conv_output_hw(hw, kernel_hw, *, stride: int = 1, padding: int = 0):
+    """Output (H', W') of a convolution with symmetric zero padding, as torch."""
+    return tuple((n + 2 * padding - k) // stride + 1 for n, k in zip(hw, kernel_hw, strict=True))
+
+
+def conv_impl(kernel_hw, out_hw, backend: str | None = None) -> str:
+    """The algorithm conv2d uses for a kernel (kH, kW) and an output map (H', W') on `backend` (default: JAX's
+    default backend), chosen by what the backend is, never by a timing at run time:
+
+    - "xla": lax.conv_general_dilated, the plain path (every non-CPU backend: cuDNN and friends);
+    - "dot": 1x1 kernels on the CPU, a strided slice then one matrix product (N·H'·W', C_in) @ (C_in, C_out): XLA's
+      CPU dot kernels beat its convolution kernels on these (about half of ResNet-50's FLOPs);
+    - "patches": larger kernels on the CPU when the output map has at most _PATCHES_MAX_OUTPUT_PIXELS pixels.
+    """
+    backend = backend or jax.default_backend()
+    if backend != "cpu":
+        return "xla"
+    if tuple(kernel_hw) == (1, 1):
+        return "dot"
+    if math.prod(out_hw) <= _PATCHES_MAX_OUTPUT_PIXELS:
+        return "patches"
+    return "xla"
+
+
+def _contract_channels(x, matrix):
+    """(N, H, W, K) x (K, C) -> (N, H, W, C): one dot_general (no reshape, no jnp wrapper in the jaxpr)."""
+    return jax.lax.dot_general(x, matrix, (((x.ndim - 1,), (0,)), ((), ())))
+
+
+def _pad_hw(x, padding: int):
+    return x if not padding else jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
+
+
+def _conv_dot(x, weight, stride: int, padding: int):
+    """1x1 convolution as slice + matmul."""
+    x = _pad_hw(x, padding)
+    if stride > 1:
+        x = x[:, ::stride, ::stride, :]
+    return _contract_channels(x, weight[0, 0])
+
+
+def _conv_patches(x, weight, stride: int, padding: int):
+    """Convolution as the kH·kW shifted, strided slices of the padded input side by side (channels minor, the order
+    of an HWIO kernel reshaped to (kH·kW·C_in, C_out)) times that matrix. Slices, not conv_general_dilated_patches,
+    which XLA computes as a convolution itself."""
     kh, kw, cin, cout = weight.shape
-    out_pixels = ((x.shape[1] + 2 * padding - kh) // stride + 1) * ((x.shape[2] + 2 * padding - kw) // stride + 1)
+    ho, wo = conv_output_hw(x.shape[1:3], (kh, kw), stride=stride, padding=padding)
+    x = _pad_hw(x, padding)
+    span_h, span_w = stride * (ho - 1) + 1, stride * (wo - 1) + 1
+    columns = [x[:, i : i + span_h : stride, j : j + span_w : stride, :] for i in range(kh) for j in range(kw)]
+    patches = columns[0] if len(columns) == 1 else jnp.concatenate(columns, axis=-1)
+    return _contract_channels(patches, weight.reshape(kh * kw * cin, cout))
+
+
+def conv2d(x, weight, *, stride: int = 1, padding: int = 0, impl: str | None = None):
+    """x: (N, H, W, C_in), weight: (kH, kW, C_in, C_out) -> (N, H', W', C_out); zero padding on each side as torch.
+
+    impl: "xla", "dot" (1x1 kernels only) or "patches"; None picks `conv_impl(...)` for the default backend. All give
+    the same values up to float rounding (tests/test_speed_paths.py)."""
+    kh, kw, _, _ = weight.shape
+    weight = weight.astype(x.dtype)
+    if impl is None:
+        impl = conv_impl((kh, kw), conv_output_hw(x.shape[1:3], (kh, kw), stride=stride, padding=padding))
+    if impl == "dot":
+        if (kh, kw) != (1, 1):
+            raise ValueError(f"conv2d impl 'dot' takes 1x1 kernels, not {kh}x{kw}")
+        return _conv_dot(x, weight, stride, padding)
+    if impl == "patches":
+        return _conv_patches(x, weight, stride, padding)
+    if impl != "xla":
+        raise ValueError(f"unknown conv2d impl {impl!r}; expected one of {CONV_IMPLS}")
     pads = ((padding, padding), (padding, padding))
-    if kh * kw > 1 and out_pixels <= _PATCHES_MAX_OUTPUT_PIXELS and jax.default_backend() == "cpu":
-        patches = jax.lax.conv_general_dilated_patches(
-            x, (kh, kw), (stride, stride), pads, dimension_numbers=("NHWC", "HWIO", "NHWC")
-        )  # (N, H', W', C_in * kH * kW), channel-major
-        return patches @ jnp.transpose(weight, (2, 0, 1, 3)).reshape(cin * kh * kw, cout).astype(x.dtype)
-    return jax.lax.conv_general_dilated(
-        x, weight.astype(x.dtype), (stride, stride), pads, dimension_numbers=("NHWC", "HWIO", "NHWC")
-    )
+    return jax.lax.conv_general_dilated(x, weight, (stride, stride), pads, dimension_numbers=("NHWC", "HWIO", "NHWC"))
 
 
 def batch_norm_init(num_features: int):
@@ -62,7 +123,8 @@ def batch_norm(params, state, x, *, train: bool, axis_name=None, momentum: float
     """torch BatchNorm1d/2d on the last axis of x: (N, C) or (N, H, W, C) -> same shape, new_state.
 
     Train mode normalises with the biased batch variance and updates the running variance with the unbiased one;
-    with `axis_name` the statistics are those of the global batch across pmap devices. Statistics in float32.
+    with `axis_name` the statistics are those of the global batch across pmap devices. Statistics in float32 (float64
+    for float64 inputs).
     """
     weight, bias = params["weight"], params["bias"]
     if not train:
@@ -70,7 +132,7 @@ def batch_norm(params, state, x, *, train: bool, axis_name=None, momentum: float
         new_state = state
     else:
         axes = tuple(range(x.ndim - 1))
-        xf = x.astype(jnp.float32)
+        xf = x.astype(jnp.promote_types(x.dtype, jnp.float32))
         mean = _global_mean(xf, axes, axis_name)
         var = _global_mean(jnp.square(xf - mean), axes, axis_name)
         count = math.prod(x.shape[:-1]) * (1 if axis_name is None else jax.lax.psum(1, axis_name))
@@ -102,7 +164,8 @@ def linear(params, x):
 
 
 def relu(x):
-    return jnp.maximum(x, 0)
+    """max(x, 0) with derivative 0 at 0, as torch (jnp.maximum would give 1/2 there)."""
+    return jax.nn.relu(x)
 
 
 def max_pool_3x3_s2(x):

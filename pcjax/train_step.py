@@ -25,7 +25,8 @@ from pcjax.losses import angle_loss, pose_nce
 from pcjax.pose import decode_bins, pose_views
 
 AXIS = "batch"
-PRECISIONS = {"f32": jnp.float32, "bf16": jnp.bfloat16}
+# "f64" is for numerical checks against a float64 reference (needs jax_enable_x64; the losses stay float32)
+PRECISIONS = {"f32": jnp.float32, "bf16": jnp.bfloat16, "f64": jnp.float64}
 
 
 class StepConfig(NamedTuple):
@@ -36,6 +37,7 @@ class StepConfig(NamedTuple):
     weighting: str = "linear"  # PoseNCE weighting of the pose distance (see pcjax.losses.pose_nce)
     freeze_encoder: bool = False  # encoder in eval mode, no encoder gradient (the reference's --lr_feat 0)
     precision: str = "f32"  # "bf16": bf16 activations and weights in the forward, f32 master params and loss
+    # ("f64": everything in float64 but the losses, for checks against float64 references; needs jax_enable_x64)
 
 
 # ----------------------------------------------------------------------------------------------- optimiser

@@ -4,6 +4,7 @@ frozen and in bf16."""
 import functools
 
 import jax
+import jax.extend.core
 import numpy as np
 import optax
 import pytest
@@ -16,10 +17,16 @@ from tests.support.torch_recipe import torch_batch, torch_step, torch_trees
 
 ARCH, SIZE, B = "resnet18", 32, 4
 LR, LR_FEAT = 1e-3, 5e-4
-# Float32 tolerances. Loss and gradient norm: relative. Parameters after each of two Adam steps: 1e-6 absolute
-# (0.1 % of one update, lr = 1e-3) plus Adam's sensitivity to a gradient error of GRAD_EPS · rms (see
-# assert_params_close); the second update m̂/√v̂ mixes two gradients, so it checks their values, not only their
-# signs. Batch-norm running statistics: relative to each tensor's scale.
+# Tolerances of the two-step comparison, which runs both networks in float64 (the losses stay float32 on the pcjax
+# side). Loss and gradient norm: relative. Parameters after each of two Adam steps: 1e-6 absolute (0.1 % of one
+# update, lr = 1e-3) plus Adam's sensitivity to a gradient error of GRAD_EPS · rms (see assert_params_close); the
+# second update m̂/√v̂ mixes two gradients, so it checks their values, not only their signs. Batch-norm running
+# statistics: relative to each tensor's scale. Why float64: in float32 the gradients of this ResNet-18 are
+# themselves ~1e-3 · rms away from the exact ones in layer4 (torch and pcjax alike, measured against float64),
+# and a pre-activation within float32 rounding of a ReLU kink (one was at -8e-7 here) can take either branch,
+# moving one channel's gradient by 5 % of rms; Adam turns such noise on near-zero components into whole-step
+# differences. In float64 neither happens, so the comparison checks the recipe, not rounding luck; the float32 step
+# is compared on loss and gradient norm (test_float32_step_matches_torch_loss_and_gradient_norm).
 LOSS_RTOL, GRAD_NORM_RTOL, PARAM_ATOL, STATE_RTOL, GRAD_EPS = 2e-5, 1e-4, 1e-6, 1e-4, 1e-4
 PRE_BN_BIASES = ("head.compress.0.bias", "head.compress.3.bias", "head.compress.6.bias")
 
@@ -46,10 +53,14 @@ def merge_scales(old, new):
     return {k: (np.maximum(old[k][0], v[0]), np.maximum(old[k][1], v[1]), old[k][2] & v[2]) for k, v in new.items()}
 
 
-def torch_models(seed=0):
-    encoder = random_resnet(ARCH, seed=seed)
-    head = random_head(encoder.feature_dim, seed=seed + 1)
+def torch_models(seed=0, dtype=torch.float32):
+    encoder = random_resnet(ARCH, seed=seed).to(dtype)
+    head = random_head(encoder.feature_dim, seed=seed + 1).to(dtype)
     return (encoder, head, *torch_trees(encoder, head))
+
+
+def torch_batch64(batch):
+    return {k: v.double() if v.is_floating_point() else v for k, v in torch_batch(batch).items()}
 
 
 def torch_optimizers(encoder, head, *, frozen=False):
@@ -174,34 +185,54 @@ def test_optimizer_matches_torch_adam_with_l2_and_step_decay(lr_feat):
 @pytest.mark.slow
 @pytest.mark.parametrize("frozen", [False, True])
 def test_two_steps_match_torch_recipe(frozen):
+    """Two steps of the recipe, pcjax (precision "f64") against torch in float64, on the same weights and batches."""
+    rng = np.random.default_rng(2)
+    with jax.enable_x64(True):
+        encoder, head, params, state = torch_models(seed=3, dtype=torch.float64)
+        optimizers = torch_optimizers(encoder, head, frozen=frozen)
+        optimizer, step = jitted_step(lr_feat=0.0 if frozen else LR_FEAT, precision="f64")
+        opt_state = optimizer.init(params)
+        start_encoder = jax.tree.map(np.array, (params["encoder"], state["encoder"]))
+        scales = None
+        for _ in range(2):
+            batch = random_batch(rng)
+            before = jax.tree.map(np.array, params)
+            want_loss, want_acc, want_grad_norm = torch_step(
+                encoder, head, optimizers, torch_batch64(batch), frozen=frozen
+            )
+            params, state, opt_state, metrics = step(params, state, opt_state, batch)
+            np.testing.assert_allclose(float(metrics["loss"]), want_loss, rtol=LOSS_RTOL)
+            np.testing.assert_allclose(float(metrics["grad_norm"]), want_grad_norm, rtol=GRAD_NORM_RTOL)
+            assert float(metrics["acc30"]) == pytest.approx(want_acc, abs=1e-6)
+            assert float(metrics["finite"]) == 1.0
+
+            scales = merge_scales(scales, torch_gradient_scales(encoder, head, before))
+            want_params, want_state = torch_trees(encoder, head)
+            assert_params_close(params, want_params, scales, {"encoder": 0.0 if frozen else LR_FEAT, "head": LR})
+            assert_trees_close(state, want_state, rtol_scale=STATE_RTOL, what="state.")
+            # continue both from torch's parameters, so that the few noise-level components cannot compound
+            params = jax.tree.map(jax.numpy.asarray, want_params)
+        if frozen:  # no update, no weight decay, eval-mode batch norm: bit-identical encoder
+            for got, start in zip(
+                jax.tree.leaves((params["encoder"], state["encoder"])), jax.tree.leaves(start_encoder), strict=True
+            ):
+                np.testing.assert_array_equal(np.asarray(got), start)
+
+
+@pytest.mark.slow
+def test_float32_step_matches_torch_loss_and_gradient_norm():
+    """The float32 step (the default, fast conv paths included) against torch in float32: loss, accuracy and total
+    gradient norm, which float32 rounding moves by far less than their tolerances."""
     rng = np.random.default_rng(2)
     encoder, head, params, state = torch_models(seed=3)
-    optimizers = torch_optimizers(encoder, head, frozen=frozen)
-    optimizer, step = jitted_step(lr_feat=0.0 if frozen else LR_FEAT)
-    opt_state = optimizer.init(params)
-    start_encoder = jax.tree.map(np.array, (params["encoder"], state["encoder"]))
-    scales = None
-    for _ in range(2):
-        batch = random_batch(rng)
-        before = jax.tree.map(np.array, params)
-        want_loss, want_acc, want_grad_norm = torch_step(encoder, head, optimizers, torch_batch(batch), frozen=frozen)
-        params, state, opt_state, metrics = step(params, state, opt_state, batch)
-        np.testing.assert_allclose(float(metrics["loss"]), want_loss, rtol=LOSS_RTOL)
-        np.testing.assert_allclose(float(metrics["grad_norm"]), want_grad_norm, rtol=GRAD_NORM_RTOL)
-        assert float(metrics["acc30"]) == pytest.approx(want_acc, abs=1e-6)
-        assert float(metrics["finite"]) == 1.0
-
-        scales = merge_scales(scales, torch_gradient_scales(encoder, head, before))
-        want_params, want_state = torch_trees(encoder, head)
-        assert_params_close(params, want_params, scales, {"encoder": 0.0 if frozen else LR_FEAT, "head": LR})
-        assert_trees_close(state, want_state, rtol_scale=STATE_RTOL, what="state.")
-        # continue both from torch's parameters, so that the few noise-level components cannot compound
-        params = jax.tree.map(jax.numpy.asarray, want_params)
-    if frozen:  # no update, no weight decay, eval-mode batch norm: bit-identical encoder
-        for got, start in zip(
-            jax.tree.leaves((params["encoder"], state["encoder"])), jax.tree.leaves(start_encoder), strict=True
-        ):
-            np.testing.assert_array_equal(np.asarray(got), start)
+    optimizers = torch_optimizers(encoder, head)
+    optimizer, step = jitted_step()
+    batch = random_batch(rng)
+    want_loss, want_acc, want_grad_norm = torch_step(encoder, head, optimizers, torch_batch(batch))
+    metrics = step(params, state, optimizer.init(params), batch)[3]
+    np.testing.assert_allclose(float(metrics["loss"]), want_loss, rtol=LOSS_RTOL)
+    np.testing.assert_allclose(float(metrics["grad_norm"]), want_grad_norm, rtol=GRAD_NORM_RTOL)
+    assert float(metrics["acc30"]) == pytest.approx(want_acc, abs=1e-6)
 
 
 def _reversed_batch(batch):
@@ -262,11 +293,13 @@ def test_bf16_runs_the_network_in_bf16_and_keeps_float32_params_and_optimiser():
     opt_state = optimizer.init(params)
     config16 = ts.StepConfig(precision="bf16")
 
-    # every convolution and matmul of the network sees bf16 operands
+    # every convolution (lax convolution, or dot_general for the CPU's 1x1 and small-map paths) and every linear
+    # layer of the network sees bf16 operands; the only float32 products are PoseNCE's similarities
     jaxpr = jax.make_jaxpr(lambda p, s, b: ts.loss_fn(p, s, b, config16))(params, state, batch)
-    convs = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "conv_general_dilated"]
-    assert len(convs) == 2 * 20  # resnet18's 20 convolutions, in the views' pass and the positives' pass
-    assert all(v.aval.dtype == jax.numpy.bfloat16 for e in convs for v in e.invars)
+    products = [e for e in _all_eqns(jaxpr.jaxpr) if e.primitive.name in ("conv_general_dilated", "dot_general")]
+    in_bf16 = [e for e in products if all(v.aval.dtype == jax.numpy.bfloat16 for v in e.invars)]
+    assert len(in_bf16) == 2 * 20 + 9  # resnet18's 20 convolutions in both passes, the head's 9 linear layers
+    assert all(v.aval.dtype == np.float32 for e in products if e not in in_bf16 for v in e.invars)
     # the step's outputs: float32 params, state and optimiser moments (traced only, not compiled)
     shapes = jax.eval_shape(
         lambda *a: ts.train_step(*a, optimizer=optimizer, config=config16), params, state, opt_state, batch
@@ -278,6 +311,17 @@ def test_bf16_runs_the_network_in_bf16_and_keeps_float32_params_and_optimiser():
     loss16, _ = jax.jit(lambda p, s, b: ts.loss_fn(p, s, b, config16))(params, state, batch)
     loss32 = step32(params, state, opt_state, batch)[3]["loss"]
     np.testing.assert_allclose(float(loss16), float(loss32), rtol=2e-2)
+
+
+def _all_eqns(jaxpr):
+    """The equations of a jaxpr and of every jaxpr nested in it (jit-wrapped jnp functions, custom_jvp, ...)."""
+    for eqn in jaxpr.eqns:
+        yield eqn
+        for param in eqn.params.values():
+            for sub in param if isinstance(param, (list, tuple)) else (param,):
+                inner = getattr(sub, "jaxpr", sub)
+                if isinstance(inner, jax.extend.core.Jaxpr):
+                    yield from _all_eqns(inner)
 
 
 def test_device_batch_splits_each_view_per_device():

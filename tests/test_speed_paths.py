@@ -1,0 +1,251 @@
+"""The CPU fast paths compute what the plain paths compute, and pcjax's process settings touch only what is unset.
+
+Every fast path of pcjax.nn.conv2d ("dot": 1x1 kernels as slice + matmul, "patches": shifted slices + matmul) is
+compared with lax.conv_general_dilated ("xla"), forward and both gradients, on random shapes and values; the
+ResNet forward and its parameter gradients with the paths conv_impl picks on this backend are compared with the
+all-"xla" model. Tolerances (float32): one layer, forward 1e-5 of the output's largest magnitude (plus 1e-5 relative),
+gradients 2e-5 of their largest magnitude (sums of up to kH·kW·C_in products reordered, nothing else differs); whole
+networks against the same network in float64, that or ACCURACY_FACTOR times the plain float32 network's error.
+"""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from pcjax import model, nn, platform, resnet
+from tests.support.examples import examples
+
+FWD_TOL, GRAD_TOL = 1e-5, 2e-5
+ACCURACY_FACTOR = 2.0
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def assert_close(got, want, tol):
+    got, want = np.asarray(got, np.float64), np.asarray(want, np.float64)
+    scale = max(float(np.abs(want).max()), 1e-30)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=tol * scale)
+
+
+def conv_and_grads(impl, x, w, stride, padding, cotangent):
+    def f(x, w):
+        return nn.conv2d(x, w, stride=stride, padding=padding, impl=impl)
+
+    y, vjp = jax.vjp(f, x, w)
+    return (y, *vjp(cotangent))
+
+
+@st.composite
+def conv_cases(draw, kernels):
+    k = draw(st.sampled_from(kernels))
+    stride = draw(st.sampled_from((1, 2)))
+    padding = draw(st.integers(0, k // 2 + 1))
+    h = draw(st.integers(max(1, k - 2 * padding), 17))
+    w = draw(st.integers(max(1, k - 2 * padding), 17))
+    n, cin, cout = draw(st.integers(1, 3)), draw(st.integers(1, 9)), draw(st.integers(1, 9))
+    return n, h, w, cin, cout, k, stride, padding, draw(st.integers(0, 2**32 - 1))
+
+
+def _check_impl(impl, case):
+    n, h, w, cin, cout, k, stride, padding, seed = case
+    rng = np.random.default_rng(seed)
+    x = jnp.asarray(rng.normal(size=(n, h, w, cin)).astype(np.float32))
+    weight = jnp.asarray(rng.normal(size=(k, k, cin, cout)).astype(np.float32))
+    ho, wo = nn.conv_output_hw((h, w), (k, k), stride=stride, padding=padding)
+    cotangent = jnp.asarray(rng.normal(size=(n, ho, wo, cout)).astype(np.float32))
+    want = conv_and_grads("xla", x, weight, stride, padding, cotangent)
+    got = conv_and_grads(impl, x, weight, stride, padding, cotangent)
+    assert got[0].shape == want[0].shape == (n, ho, wo, cout)
+    assert_close(got[0], want[0], FWD_TOL)
+    assert_close(got[1], want[1], GRAD_TOL)  # d/dx
+    assert_close(got[2], want[2], GRAD_TOL)  # d/dweight
+
+
+@settings(max_examples=examples(25), deadline=None)
+@given(conv_cases(kernels=(1,)))
+def test_dot_path_equals_the_plain_convolution(case):
+    _check_impl("dot", case)
+
+
+@settings(max_examples=examples(25), deadline=None)
+@given(conv_cases(kernels=(1, 2, 3, 5, 7)))
+def test_patches_path_equals_the_plain_convolution(case):
+    _check_impl("patches", case)
+
+
+@pytest.mark.parametrize("dtype", [jnp.bfloat16])
+def test_fast_paths_keep_the_activation_dtype(dtype):
+    x = jnp.ones((1, 6, 6, 4), dtype)
+    for impl, k in (("dot", 1), ("patches", 3), ("xla", 3)):
+        assert nn.conv2d(x, jnp.ones((k, k, 4, 2)), padding=k // 2, impl=impl).dtype == dtype
+
+
+def test_conv_impl_is_chosen_by_the_backend():
+    assert nn.conv_impl((1, 1), (56, 56), "cpu") == "dot"
+    assert nn.conv_impl((3, 3), (56, 56), "cpu") == "xla"
+    assert nn.conv_impl((3, 3), (2, 2), "cpu") == "patches"
+    assert nn.conv_impl((7, 7), (112, 112), "cpu") == "xla"
+    for backend in ("gpu", "cuda", "rocm", "tpu"):
+        assert {nn.conv_impl(k, hw, backend) for k in ((1, 1), (3, 3)) for hw in ((1, 1), (56, 56))} == {"xla"}
+    with pytest.raises(ValueError, match="1x1"):
+        nn.conv2d(jnp.ones((1, 4, 4, 2)), jnp.ones((3, 3, 2, 2)), impl="dot")
+    with pytest.raises(ValueError, match="unknown conv2d impl"):
+        nn.conv2d(jnp.ones((1, 4, 4, 2)), jnp.ones((3, 3, 2, 2)), impl="winograd")
+
+
+RESIDUAL_BN_SCALE = 0.2
+
+
+def _well_conditioned(params):
+    """Scale the weights of bn2 and bn3 in every residual block by 0.2 (small residual branches, as in a trained
+    network). At plain initialisation, or with only bn3 scaled, a train-mode ResNet-50 on 4 images of 64 px is
+    chaotic: in torch, a float64 forward moves some gradients by 6-25 % when the input moves by 1e-7, so float32
+    rounding alone does too and would hide any error of a fast path. Scaled this way, the same nudge moves them by
+    3e-6, and torch's float32 gradients are within 1e-5 of its float64 ones."""
+
+    def scale(path, value):
+        keys = [p.key for p in path]
+        residual_bn = keys[0].startswith("layer") and keys[-2] in ("bn2", "bn3") and keys[-1] == "weight"
+        return value * RESIDUAL_BN_SCALE if residual_bn else value
+
+    return jax.tree_util.tree_map_with_path(scale, params)
+
+
+def _resnet_runner(arch, size):
+    """run_fn(dtype) jit-compiles, with the conv paths conv_impl picks at that moment, a function images -> flat dict
+    of features, batch-norm statistics and every parameter gradient of a train-mode forward of a well-conditioned
+    random ResNet, everything in `dtype` (float64 needs jax.enable_x64), and returns its values as float64 numpy."""
+    params, state = model.init(jax.random.key(5), arch)
+    enc_params, enc_state = _well_conditioned(params["encoder"]), state["encoder"]
+    rng = np.random.default_rng(9)
+    images = rng.normal(size=(4, size, size, 3))
+    probe = rng.normal(size=(4, resnet.feature_dim(arch)))
+
+    def run_fn(dtype):
+        cast = lambda tree: jax.tree.map(lambda v: v.astype(dtype) if v.dtype == jnp.float32 else v, tree)
+        p, s = cast(enc_params), cast(enc_state)
+
+        @jax.jit
+        def run(x, probe):
+            def loss(p):
+                feats, new_state = resnet.apply(p, s, x, train=True)
+                return jnp.sum(feats * probe), (feats, new_state)
+
+            (_, (feats, new_state)), grads = jax.value_and_grad(loss, has_aux=True)(p)
+            return {"features": feats, **model.flatten({"state": new_state, "grad": grads})}
+
+        out = run(jnp.asarray(images, dtype), jnp.asarray(probe, dtype))
+        return {k: np.asarray(v, np.float64) for k, v in out.items()}
+
+    return run_fn
+
+
+def _smooth_avg_pool(x):
+    """3x3 stride-2 average pool, zero padding 1: a smooth stand-in for the max pool (same shapes)."""
+    window = jax.lax.reduce_window(x, 0.0, jax.lax.add, (1, 3, 3, 1), (1, 2, 2, 1), ((0, 0), (1, 1), (1, 1), (0, 0)))
+    return window / 9.0
+
+
+@pytest.mark.parametrize(("arch", "size"), [("resnet18", 40), pytest.param("resnet50", 64, marks=pytest.mark.slow)])
+def test_resnet_with_the_fast_paths_is_as_accurate_as_the_plain_resnet(arch, size, monkeypatch):
+    """Train-mode forward (features, batch-norm statistics) and the gradient of every parameter in float32, with the
+    fast paths and with the all-"xla" model, against the plain model in float64: each output within FWD_TOL /
+    GRAD_TOL of its largest magnitude, or within ACCURACY_FACTOR times the plain float32 model's error if that is
+    more. ReLU and the max pool are swapped for softplus and an average pool here: with them, dozens of
+    pre-activations lie within float32 rounding of a kink (|x| < 1e-6 in float64) or of a max-pool tie, and any
+    two float32 computations, torch's included, may take different branches there, which moves whole channels'
+    gradients by up to ~0.5 % for reasons that have nothing to do with the convolutions under test."""
+    monkeypatch.setattr(nn, "relu", jax.nn.softplus)
+    monkeypatch.setattr(nn, "max_pool_3x3_s2", _smooth_avg_pool)
+    run_fn = _resnet_runner(arch, size)
+    assert {nn.conv_impl((1, 1), (8, 8)), nn.conv_impl((3, 3), (1, 1))} == {"dot", "patches"}, "a CPU test"
+    fast = run_fn(jnp.float32)
+    monkeypatch.setattr(nn, "conv_impl", lambda *args, **kwargs: "xla")
+    plain = run_fn(jnp.float32)
+    with jax.enable_x64(True):
+        exact = run_fn(jnp.float64)
+    ratios = {}
+    for name, want in exact.items():
+        scale = max(float(np.abs(want).max()), 1e-30)
+        plain_err = float(np.abs(plain[name] - want).max())
+        relative = FWD_TOL if name == "features" or name.startswith("state") else GRAD_TOL
+        tol = max(ACCURACY_FACTOR * plain_err, relative * scale)
+        err = float(np.abs(fast[name] - want).max())
+        ratios[name] = err / tol
+        assert err <= tol, f"{name}: the fast paths are off by {err:.3g}, the plain float32 model by {plain_err:.3g}"
+    print(f"{arch}: worst error / tolerance {max(ratios.values()):.2f} ({max(ratios, key=ratios.get)})")
+
+
+# ------------------------------------------------------------------------------------------- process settings
+
+
+def test_xla_flag_is_set_only_where_the_user_left_xla_flags_unset(monkeypatch):
+    monkeypatch.setattr(platform, "_backend_started", lambda: False)
+    monkeypatch.setattr(platform, "_accelerator_plugin_installed", lambda: False)
+    env = {}
+    assert platform.configure_xla_flags(env) == "set" and env["XLA_FLAGS"] == platform.YNN_CONV_FLAG
+    for user in ("", "--xla_force_host_platform_device_count=2"):
+        env = {"XLA_FLAGS": user}
+        assert platform.configure_xla_flags(env) == "user XLA_FLAGS" and env == {"XLA_FLAGS": user}
+    env = {"JAX_PLATFORMS": "cuda"}
+    assert platform.configure_xla_flags(env) == "not a CPU-only JAX" and "XLA_FLAGS" not in env
+    monkeypatch.setattr(platform, "_accelerator_plugin_installed", lambda: True)
+    assert platform.configure_xla_flags({}) == "not a CPU-only JAX"
+    assert platform.configure_xla_flags(env := {"JAX_PLATFORMS": "cpu"}) == "set" and "XLA_FLAGS" in env
+    monkeypatch.setattr(platform, "_backend_started", lambda: True)
+    assert platform.configure_xla_flags(env := {"JAX_PLATFORMS": "cpu"}) == "backend already initialised"
+    assert "XLA_FLAGS" not in env
+    monkeypatch.setattr(platform, "_backend_started", lambda: False)
+    monkeypatch.setattr(platform, "_version", lambda dist: (0, 4, 30))
+    assert platform.configure_xla_flags({"JAX_PLATFORMS": "cpu"}) == "jaxlib too old"
+
+
+def test_compilation_cache_choices_that_do_not_touch_jax():
+    assert platform.configure_compilation_cache({"PCJAX_COMPILATION_CACHE": "0"}) == "off"
+    assert platform.configure_compilation_cache({"PCJAX_COMPILATION_CACHE": "off"}) == "off"
+    mine = {"JAX_COMPILATION_CACHE_DIR": "/somewhere"}
+    assert platform.configure_compilation_cache(mine) == "user: /somewhere"
+    assert platform.default_cache_dir({"XDG_CACHE_HOME": "/x"}) == os.path.join("/x", "pcjax", "jax")
+
+
+def _fresh_interpreter(code, tmp_path, **env_changes):
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR")}
+    env.update({"XDG_CACHE_HOME": str(tmp_path), "JAX_PLATFORMS": "cpu", "PYTHONPATH": ROOT}, **env_changes)
+    env = {k: v for k, v in env.items() if v is not None}
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, cwd=ROOT)
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+PROBE = """
+import json, os, pcjax, jax, jax.numpy as jnp
+jax.jit(lambda x: jnp.sin(x) @ x)(jnp.ones((8, 8))).block_until_ready()
+cache = jax.config.jax_compilation_cache_dir
+print(json.dumps({"settings": pcjax.platform.settings(), "XLA_FLAGS": os.environ.get("XLA_FLAGS"), "cache": cache,
+                  "devices": len(jax.devices()), "files": sorted(os.listdir(cache)) if cache else []}))
+"""
+
+
+def test_import_sets_the_flag_and_the_cache_in_a_fresh_interpreter(tmp_path):
+    out = _fresh_interpreter(PROBE, tmp_path, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    assert out["XLA_FLAGS"] == platform.YNN_CONV_FLAG and out["settings"]["xla_flags"] == "set"
+    assert out["devices"] == 1  # one device is the CPU default: simulated devices are for tests
+    assert out["cache"] == str(tmp_path / "pcjax" / "jax") and out["files"], "the cache should hold the compiled code"
+
+
+def test_user_settings_win_in_a_fresh_interpreter(tmp_path):
+    mine = str(tmp_path / "mine")
+    out = _fresh_interpreter(
+        PROBE, tmp_path, XLA_FLAGS="--xla_force_host_platform_device_count=3", JAX_COMPILATION_CACHE_DIR=mine
+    )
+    assert out["XLA_FLAGS"] == "--xla_force_host_platform_device_count=3" and out["devices"] == 3
+    assert out["cache"] == mine and out["settings"]["compilation_cache"] == f"user: {mine}"
+    out = _fresh_interpreter(PROBE, tmp_path, XLA_FLAGS="", PCJAX_COMPILATION_CACHE="0")
+    assert out["XLA_FLAGS"] == "" and out["cache"] is None
