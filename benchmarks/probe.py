@@ -1,0 +1,129 @@
+"""One measurement in a fresh interpreter, printed as one JSON line: what `python -m benchmarks` cannot measure in
+its own process (compile time against a given persistent-cache folder; peak RSS of one framework alone).
+
+    python -m benchmarks.probe compile --cache DIR [--arch resnet50 --size 224 --batch 8]
+    python -m benchmarks.probe rss --framework pcjax|torch [--arch ... --size ... --batch ... --steps 2]
+
+compile: seconds to trace + lower, to compile (or load from the cache) and to run the first step, of the pcjax
+training step, with JAX's persistent compilation cache in DIR (pcjax's default settings otherwise).
+rss: peak resident set size (VmHWM) of this process after building the model and taking `--steps` steps,
+and the RSS before the first step (weights and batch allocated, nothing run).
+"""
+
+import argparse
+import json
+import os
+import resource
+import sys
+import time
+
+
+def _status_mb(field: str) -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def _rss_mb() -> float:
+    return _status_mb("VmRSS")
+
+
+def _peak_mb() -> float:
+    """Peak RSS of this interpreter: VmHWM (Linux). Not ru_maxrss, which Linux carries over from the parent across
+    fork + exec, so every probe started from a big benchmark process would report the parent's peak."""
+    peak = _status_mb("VmHWM")
+    return peak if peak == peak else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def compile_probe(args) -> dict:
+    os.environ["PCJAX_COMPILATION_CACHE"] = args.cache
+    import jax
+
+    import pcjax
+    from benchmarks.workloads import loader_batch
+    from pcjax import model
+    from pcjax import train_step as ts
+
+    entries_before = len(os.listdir(args.cache)) if os.path.isdir(args.cache) else 0
+    start = time.perf_counter()
+    devices = jax.local_devices()
+    params, state = jax.jit(model.init, static_argnums=1)(jax.random.key(0), args.arch)
+    optimizer, step = ts.recipe_step(lr=1e-4, lr_feat=1e-4, decay_step=10**6, config=ts.StepConfig())
+    carry = ts.replicate((params, state, optimizer.init(params)), devices)
+    batch = ts.shard(ts.device_batch(loader_batch(args.batch, args.size), len(devices)), devices)
+    jax.block_until_ready((carry, batch))
+    setup_s = time.perf_counter() - start
+
+    start = time.perf_counter()
+    lowered = step.lower(*carry, batch)
+    lower_s = time.perf_counter() - start
+    start = time.perf_counter()
+    compiled = lowered.compile()
+    compile_s = time.perf_counter() - start
+    start = time.perf_counter()
+    jax.block_until_ready(compiled(*carry, batch))
+    first_step_s = time.perf_counter() - start
+    entries_after = len(os.listdir(args.cache)) if os.path.isdir(args.cache) else 0
+    return {
+        "setup_s": setup_s,
+        "trace_lower_s": lower_s,
+        "compile_s": compile_s,
+        "first_step_s": first_step_s,
+        "cache_entries_before": entries_before,
+        "cache_entries_after": entries_after,
+        "peak_rss_mb": _peak_mb(),
+        "settings": {k: v for k, v in pcjax.platform.settings().items() if k != "cpu"},
+    }
+
+
+def rss_probe(args) -> dict:
+    from benchmarks import workloads
+
+    if args.framework == "pcjax":
+        import jax
+
+        from pcjax import model
+
+        params, state = jax.jit(model.init, static_argnums=1)(jax.random.key(0), args.arch)
+        jax.block_until_ready((params, state))
+        before = _rss_mb()
+        run, _ = workloads.jax_train_step(args.arch, args.size, args.batch, trees=(params, state))
+        del params, state
+    else:
+        import torch
+
+        torch.set_num_threads(os.cpu_count() or 1)
+        from tests.support.torch_models import ResNet
+        from tests.support.torch_models import random_head as head_of
+
+        encoder = ResNet(args.arch)
+        models = (encoder, head_of(encoder.feature_dim, seed=1))
+        before = _rss_mb()
+        run = workloads.torch_train_step(args.arch, args.size, args.batch, models=models)
+        run()
+    for _ in range(args.steps - 1):
+        run()
+    return {"framework": args.framework, "rss_before_mb": before, "peak_rss_mb": _peak_mb(), "rss_after_mb": _rss_mb()}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("what", choices=("compile", "rss"))
+    parser.add_argument("--cache", help="compile: the persistent compilation cache folder")
+    parser.add_argument("--framework", choices=("pcjax", "torch"), default="pcjax")
+    parser.add_argument("--arch", default="resnet50")
+    parser.add_argument("--size", type=int, default=224)
+    parser.add_argument("--batch", type=int, default=8)
+    parser.add_argument("--steps", type=int, default=2)
+    args = parser.parse_args(argv)
+    if args.what == "compile" and not args.cache:
+        parser.error("compile needs --cache DIR")
+    result = compile_probe(args) if args.what == "compile" else rss_probe(args)
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,319 @@
+"""`python -m benchmarks`: pcjax against the paper's PyTorch recipe at the paper's size, side by side, one process.
+
+    python -m benchmarks [--quick] [--json out.json] [--markdown table.md] [--reps N]
+
+For every figure both implementations are built on the same weights and inputs (benchmarks/workloads.py), warmed
+up, then timed in alternating repetitions (pcjax, PyTorch, PyTorch variant, ..., rotating who goes first), so that
+both see the same machine conditions. Reported per row: the median time, the spread (min-max over repetitions)
+and the ratio pcjax/PyTorch in throughput (> 1: pcjax faster) as the median of the per-repetition ratios, with
+their min-max. Compile time (cold: an empty persistent-cache folder; warm: the same folder again) and peak RSS
+run in fresh interpreters (benchmarks/probe.py). --quick: the paper-size train step at B = 2, inference at B = 8
+and the warm compile (under 3 minutes on 2 cores once the cache is warm, about one cold compile more the first
+time); the full run adds B = 8, inference at B = 32, the small-size extras, bf16 rows, cold compile, peak RSS and
+the loader and convert benchmarks.
+
+Timings are only worth reading on a quiet machine: the load average is printed with every figure.
+"""
+
+import argparse
+import datetime
+import json
+import os
+import platform as stdlib_platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def machine() -> dict:
+    import jax
+    import jaxlib
+    import torch
+
+    import pcjax
+
+    settings = pcjax.platform.settings()
+    return {
+        "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
+        "cpu": settings["cpu"],
+        "python": stdlib_platform.python_version(),
+        "jax": jax.__version__,
+        "jaxlib": jaxlib.__version__,
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "jax_devices": [str(d) for d in jax.local_devices()],
+        "pcjax_settings": {k: v for k, v in settings.items() if k != "cpu"},
+        "load_average_at_start": os.getloadavg(),
+    }
+
+
+def alternate(runs: dict, reps: int) -> dict:
+    """{name: zero-argument callable} -> {name: [seconds per repetition]}, repetitions interleaved."""
+    names = list(runs)
+    times = {name: [] for name in names}
+    for rep in range(reps):
+        order = names[rep % len(names) :] + names[: rep % len(names)]
+        for name in order:
+            start = time.perf_counter()
+            runs[name]()
+            times[name].append(time.perf_counter() - start)
+    return times
+
+
+def summarise(times: dict, items: int, reference: str, unit: str) -> list:
+    """Rows {name, median_s, min_s, max_s, per_s, ratio vs reference (median, min, max of paired ratios)}."""
+    rows = []
+    for name, ts in times.items():
+        row = {
+            "name": name,
+            "median_s": statistics.median(ts),
+            "min_s": min(ts),
+            "max_s": max(ts),
+            "throughput": items / statistics.median(ts),
+            "unit": unit,
+            "times_s": ts,
+        }
+        if name != reference:
+            ratios = [ref / own for ref, own in zip(times[reference], ts, strict=True)]
+            row["ratio_vs"] = reference
+            row["ratio"] = statistics.median(ratios)
+            row["ratio_min"], row["ratio_max"] = min(ratios), max(ratios)
+        rows.append(row)
+    return rows
+
+
+def _print_rows(title, rows, load_before):
+    print(f"\n{title}  (load average before: {load_before:.2f}, after: {os.getloadavg()[0]:.2f})")
+    for r in rows:
+        ratio = ""
+        if "ratio" in r:
+            ratio = f"   {r['ratio_vs']}/{r['name']} = {r['ratio']:.2f} ({r['ratio_min']:.2f}-{r['ratio_max']:.2f})"
+        print(
+            f"  {r['name']:<28} {r['throughput']:8.2f} {r['unit']:<12} median {r['median_s']:7.3f} s "
+            f"({r['min_s']:.3f}-{r['max_s']:.3f}){ratio}",
+            flush=True,
+        )
+
+
+def train_figure(arch, size, b, reps, *, extras=False) -> dict:
+    """pcjax's step against PyTorch eager NCHW (the reference), plus channels_last and bf16 rows when extras."""
+    from benchmarks import workloads as w
+
+    models = w.torch_models(arch)
+    trees = w.jax_trees(*models)
+    load_before = os.getloadavg()[0]
+    runs, compile_s = {}, {}
+    runs["pcjax"], compile_s["pcjax"] = w.jax_train_step(arch, size, b, trees=trees)
+    if extras:
+        runs["pcjax bf16"], compile_s["pcjax bf16"] = w.jax_train_step(arch, size, b, "bf16", trees=trees)
+    runs["torch eager"] = w.torch_train_step(arch, size, b, models=w.torch_models(arch))
+    if extras:
+        runs["torch channels_last"] = w.torch_train_step(arch, size, b, channels_last=True, models=w.torch_models(arch))
+        runs["torch bf16 autocast"] = w.torch_train_step(arch, size, b, bf16=True, models=w.torch_models(arch))
+    for name, run in runs.items():  # warm-up (torch: allocator, oneDNN primitive caches)
+        if not name.startswith("pcjax"):
+            run()
+    times = alternate(runs, reps)
+    rows = summarise(times, b, "torch eager", "originals/s")
+    for row in rows:  # every torch row also against pcjax: pcjax throughput / that row's
+        if not row["name"].startswith("pcjax"):
+            paired = [t / p for p, t in zip(times["pcjax"], times[row["name"]], strict=True)]
+            row["pcjax_ratio"], row["pcjax_ratio_min"], row["pcjax_ratio_max"] = (
+                statistics.median(paired), min(paired), max(paired))  # fmt: skip
+    title = f"train step, {arch} {size}px, B = {b} originals ({4 * b} encoder images)"
+    _print_rows(title, rows, load_before)
+    for row in rows:
+        if "pcjax_ratio" in row:
+            print(f"    pcjax / {row['name']}: {row['pcjax_ratio']:.2f} ({row['pcjax_ratio_min']:.2f}-"
+                  f"{row['pcjax_ratio_max']:.2f})")  # fmt: skip
+    return {"figure": "train", "arch": arch, "size": size, "batch": b, "rows": rows, "first_call_s": compile_s,
+            "load_before": load_before, "load_after": os.getloadavg()[0]}  # fmt: skip
+
+
+def inference_figure(arch, size, b, reps) -> dict:
+    from benchmarks import workloads as w
+
+    models = w.torch_models(arch)
+    trees = w.jax_trees(*models)
+    load_before = os.getloadavg()[0]
+    runs = {}
+    runs["pcjax"], first = w.jax_inference(arch, size, b, trees=trees)
+    for mode in ("eager", "channels_last", "jit.freeze"):
+        runs[f"torch {mode}"] = w.torch_inference(arch, size, b, mode=mode, models=w.torch_models(arch))
+    times = alternate(runs, reps)
+    rows = summarise(times, b, "pcjax", "images/s")
+    for row in rows:  # express every ratio as pcjax / torch row (throughput)
+        if "ratio" in row:
+            row["pcjax_ratio"], row["pcjax_ratio_min"], row["pcjax_ratio_max"] = (
+                row.pop("ratio"), row.pop("ratio_min"), row.pop("ratio_max"))  # fmt: skip
+            row["pcjax_ratio"], row["pcjax_ratio_min"], row["pcjax_ratio_max"] = (
+                1 / row["pcjax_ratio"], 1 / row["pcjax_ratio_max"], 1 / row["pcjax_ratio_min"])  # fmt: skip
+            row.pop("ratio_vs")
+    title = f"inference (eval, batch norm folded on the pcjax side), {arch} {size}px, B = {b}"
+    _print_rows(title, rows, load_before)
+    for row in rows:
+        if "pcjax_ratio" in row:
+            print(f"    pcjax / {row['name']}: {row['pcjax_ratio']:.2f} ({row['pcjax_ratio_min']:.2f}-"
+                  f"{row['pcjax_ratio_max']:.2f})")  # fmt: skip
+    return {"figure": "inference", "arch": arch, "size": size, "batch": b, "rows": rows, "first_call_s": first,
+            "load_before": load_before, "load_after": os.getloadavg()[0]}  # fmt: skip
+
+
+def _probe(*args) -> dict:
+    env = {**os.environ, "PYTHONPATH": ROOT + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    done = subprocess.run([sys.executable, "-m", "benchmarks.probe", *args], capture_output=True, text=True,
+                          cwd=ROOT, env=env)  # fmt: skip
+    if done.returncode != 0:
+        raise RuntimeError(f"probe {' '.join(args)} failed:\n{done.stderr[-3000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def compile_figure(arch, size, b, *, cold: bool) -> dict:
+    """Cold (empty cache folder) and warm (same folder, second interpreter) compile of the pcjax train step; in
+    --quick, only warm, against pcjax's default cache folder (which the in-process train figure filled)."""
+    import pcjax
+
+    result = {"figure": "compile", "arch": arch, "size": size, "batch": b}
+    common = ["--arch", arch, "--size", str(size), "--batch", str(b)]
+    if cold:
+        with tempfile.TemporaryDirectory(prefix="pcjax_cache_") as folder:
+            result["cold"] = _probe("compile", "--cache", folder, *common)
+            result["warm"] = _probe("compile", "--cache", folder, *common)
+    else:
+        folder = pcjax.platform.settings()["compilation_cache"]
+        if folder == "off" or folder.startswith("user: "):
+            folder = folder[len("user: ") :] if folder.startswith("user: ") else tempfile.mkdtemp(prefix="pcjax_")
+        result["warm"] = _probe("compile", "--cache", folder, *common)
+    print(f"\ncompile of the train step, {arch} {size}px B = {b} (fresh interpreter each):")
+    for kind in ("cold", "warm"):
+        if kind in result:
+            r = result[kind]
+            print(f"  {kind:<5} trace+lower {r['trace_lower_s']:6.2f} s, compile {r['compile_s']:6.2f} s, "
+                  f"first step {r['first_step_s']:6.2f} s, cache entries {r['cache_entries_before']} -> "
+                  f"{r['cache_entries_after']}, peak RSS {r['peak_rss_mb']:.0f} MB", flush=True)  # fmt: skip
+    return result
+
+
+def rss_figure(arch, size, b) -> dict:
+    rows = {fw: _probe("rss", "--framework", fw, "--arch", arch, "--size", str(size), "--batch", str(b))
+            for fw in ("pcjax", "torch")}  # fmt: skip
+    ratio = rows["pcjax"]["peak_rss_mb"] / rows["torch"]["peak_rss_mb"]
+    print(f"\npeak RSS of the train step, {arch} {size}px B = {b}, 2 steps (fresh interpreter each; pcjax with its "
+          "persistent cache as it stands):")  # fmt: skip
+    for fw, r in rows.items():
+        print(f"  {fw:<6} peak {r['peak_rss_mb']:7.0f} MB (before the first step {r['rss_before_mb']:.0f} MB)")
+    print(f"  pcjax / torch peak: {ratio:.2f}")
+    return {"figure": "rss", "arch": arch, "size": size, "batch": b, "rows": rows, "ratio": ratio}
+
+
+def other_benchmarks(quick: bool) -> dict:
+    """The loader and convert benchmarks that exist (their own output, kept as text)."""
+    out = {}
+    commands = {
+        "loader": ["benchmarks.bench_loader", "--images", "48", "--repeats", "1"],
+        "convert": ["benchmarks.bench_convert", "--repeats", "2"],
+    }
+    for name, command in commands.items():
+        if quick:
+            continue
+        done = subprocess.run([sys.executable, "-m", *command], capture_output=True, text=True, cwd=ROOT)
+        out[name] = {"command": "python -m " + " ".join(command), "returncode": done.returncode,
+                     "output": done.stdout[-6000:] + done.stderr[-2000:]}  # fmt: skip
+        print(f"\n=== {out[name]['command']}\n{done.stdout.strip()}", flush=True)
+    return out
+
+
+def markdown(report: dict) -> str:
+    m = report["machine"]
+    cpu = m["cpu"]
+    lines = [
+        f"Measured {m['date']} on {cpu['model']}, {cpu['cores']} cores ({', '.join(cpu['flags'])}); "
+        f"jax {m['jax']}, torch {m['torch']} ({m['torch_threads']} threads); XLA_FLAGS as pcjax left it: "
+        f"`{m['pcjax_settings'].get('XLA_FLAGS')}`; load average at start {m['load_average_at_start'][0]:.2f}.",
+        "",
+        "| figure | pcjax | PyTorch | pcjax / PyTorch (median, min-max) |",
+        "| --- | --- | --- | --- |",
+    ]
+    for fig in report["figures"]:
+        if fig["figure"] in ("train", "inference"):
+            rows = {r["name"]: r for r in fig["rows"]}
+            pc = rows["pcjax"]
+            what = "train step" if fig["figure"] == "train" else "inference"
+            unit = "originals/s" if fig["figure"] == "train" else "img/s"
+            for name, r in rows.items():
+                if name.startswith("pcjax") and name != "pcjax":
+                    ref = rows["torch eager"]
+                    paired = [t / p for p, t in zip(r["times_s"], ref["times_s"], strict=True)]
+                    lines.append(
+                        f"| {what} {fig['arch']} {fig['size']} px B={fig['batch']}: {name} vs torch eager | "
+                        f"{r['throughput']:.2f} {unit} | {ref['throughput']:.2f} | "
+                        f"{statistics.median(paired):.2f} ({min(paired):.2f}-{max(paired):.2f}) |"
+                    )
+                elif not name.startswith("pcjax"):
+                    lines.append(
+                        f"| {what} {fig['arch']} {fig['size']} px B={fig['batch']}: {name} | "
+                        f"{pc['throughput']:.2f} {unit} | {r['throughput']:.2f} | "
+                        f"{r['pcjax_ratio']:.2f} ({r['pcjax_ratio_min']:.2f}-{r['pcjax_ratio_max']:.2f}) |"
+                    )
+        elif fig["figure"] == "compile":
+            for kind in ("cold", "warm"):
+                if kind in fig:
+                    r = fig[kind]
+                    total = r["trace_lower_s"] + r["compile_s"]
+                    lines.append(
+                        f"| compile train step {fig['arch']} {fig['size']} px B={fig['batch']}, {kind} cache | "
+                        f"{total:.1f} s (trace+lower {r['trace_lower_s']:.1f}, compile {r['compile_s']:.1f}) | "
+                        "- | - |"
+                    )
+        elif fig["figure"] == "rss":
+            r = fig["rows"]
+            lines.append(
+                f"| peak RSS train step {fig['arch']} {fig['size']} px B={fig['batch']} | "
+                f"{r['pcjax']['peak_rss_mb']:.0f} MB | {r['torch']['peak_rss_mb']:.0f} MB | {fig['ratio']:.2f} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="the headline figures only (under 3 minutes warm)")
+    parser.add_argument("--json", help="write the full report (every repetition's time) to this file")
+    parser.add_argument("--markdown", help="write the Markdown table to this file")
+    parser.add_argument("--reps", type=int, help="timed repetitions per figure (default: 3 quick, 5 full)")
+    args = parser.parse_args(argv)
+    reps = args.reps or (3 if args.quick else 5)
+    report = {"machine": machine(), "quick": args.quick, "reps": reps, "figures": []}
+    m = report["machine"]
+    print(f"{m['date']}  {m['cpu']['model']}, {m['cpu']['cores']} cores, flags {' '.join(m['cpu']['flags'])}")
+    print(f"jax {m['jax']} ({', '.join(m['jax_devices'])}), torch {m['torch']} ({m['torch_threads']} threads); "
+          f"pcjax settings {m['pcjax_settings']}")  # fmt: skip
+    started = time.perf_counter()
+    figs = report["figures"]
+    if args.quick:
+        figs.append(train_figure("resnet50", 224, 2, reps))
+        figs.append(inference_figure("resnet50", 224, 8, reps))
+        figs.append(compile_figure("resnet50", 224, 2, cold=False))
+    else:
+        for b in (2, 8):
+            figs.append(train_figure("resnet50", 224, b, reps, extras=b == 8))
+        for b in (8, 32):
+            figs.append(inference_figure("resnet50", 224, b, reps))
+        for arch, size, b in (("resnet18", 32, 32), ("resnet18", 96, 16), ("resnet50", 96, 8)):
+            figs.append(train_figure(arch, size, b, reps))
+        figs.append(compile_figure("resnet50", 224, 8, cold=True))
+        figs.append(rss_figure("resnet50", 224, 8))
+        report["other"] = other_benchmarks(args.quick)
+    report["wall_s"] = time.perf_counter() - started
+    table = markdown(report)
+    print(f"\n{table}\n(total {report['wall_s']:.0f} s)")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(report, f, indent=1)
+    if args.markdown:
+        with open(args.markdown, "w") as f:
+            f.write(table)
+    return 0

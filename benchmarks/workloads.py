@@ -1,0 +1,177 @@
+"""The computations `python -m benchmarks` times, each built twice, pcjax and PyTorch, on the same weights and inputs.
+
+Train step: the paper's recipe on B originals (3B views [original, flipped, rotated] through encoder + head, angle
+loss on them, B positives through the encoder, PoseNCE, backward, Adam with L2 weight decay on encoder and head).
+pcjax runs `pcjax.train_step.recipe_step` (what `train.py` runs: pmapped over the local devices, one on a CPU);
+PyTorch runs tests/support/torch_recipe.py's `torch_step`, the reference's semantics written independently.
+Inference: eval mode, encoder + head on B preprocessed crops. pcjax runs `pcjax.model.predict` on the batch-norm-
+folded trees (`pcjax.fold.fold_model`, what `evaluate.py` does by default); PyTorch runs the same modules eagerly in
+NCHW, in channels_last, and as `torch.jit.freeze(torch.jit.trace(...))`.
+
+Every builder returns a zero-argument callable that runs one repetition to completion (results synchronised).
+"""
+
+import os
+
+import numpy as np
+
+ARCH, SIZE = "resnet50", 224  # the paper's encoder and crop size
+LR = 1e-4
+
+
+def loader_batch(b: int, size: int, seed: int = 0) -> dict:
+    """A loader-shaped batch of b originals: four (b, S, S, 3) float32 views and the three views' angles."""
+    rng = np.random.default_rng(seed)
+    names = ("original", "flipped", "rotated", "positive")
+    batch = {n: rng.normal(size=(b, size, size, 3)).astype(np.float32) for n in names}
+    low, high = np.array([0.0, -85.0, -175.0]), np.array([360.0, 85.0, 175.0])
+    batch.update({f"angles_{n}": rng.uniform(low, high, size=(b, 3)).astype(np.float32) for n in names[:3]})
+    return batch
+
+
+def torch_models(arch: str, seed: int = 0):
+    """(encoder, head) torch modules with seeded random weights (tests/support/torch_models.py)."""
+    import torch
+
+    from tests.support.torch_models import random_head, random_resnet
+
+    torch.set_num_threads(os.cpu_count() or 1)
+    encoder = random_resnet(arch, seed=seed)
+    return encoder, random_head(encoder.feature_dim, seed=seed + 1)
+
+
+def jax_trees(encoder, head):
+    """The torch modules' weights as pcjax (params, state)."""
+    from tests.support.torch_recipe import torch_trees
+
+    return torch_trees(encoder, head)
+
+
+# ------------------------------------------------------------------------------------------------ train step
+
+
+def jax_train_step(arch: str, size: int, b: int, precision: str = "f32", trees=None):
+    """(run, compile_seconds): run() takes one pcjax training step on a fixed device batch."""
+    import time
+
+    import jax
+
+    from pcjax import model
+    from pcjax import train_step as ts
+
+    devices = jax.local_devices()
+    params, state = trees if trees is not None else model.init(jax.random.key(0), arch)
+    optimizer, step = ts.recipe_step(lr=LR, lr_feat=LR, decay_step=10**6, config=ts.StepConfig(precision=precision))
+    carry = [ts.replicate((params, state, optimizer.init(params)), devices)]
+    batch = ts.shard(ts.device_batch(loader_batch(b, size), len(devices)), devices)
+
+    def run():
+        *out, metrics = step(*carry[0], batch)
+        carry[0] = out
+        jax.block_until_ready(metrics)
+
+    start = time.perf_counter()
+    run()  # trace + compile (or load from the persistent cache) + the first step
+    return run, time.perf_counter() - start
+
+
+def torch_train_step(arch: str, size: int, b: int, *, channels_last: bool = False, bf16: bool = False, models=None):
+    """run() takes one step of the PyTorch recipe (eager; optionally channels_last and/or bf16 autocast)."""
+    import contextlib
+
+    import torch
+
+    from tests.support.torch_recipe import torch_batch, torch_step
+
+    encoder, head = models if models is not None else torch_models(arch)
+    memory_format = torch.channels_last if channels_last else torch.contiguous_format
+    encoder = encoder.to(memory_format=memory_format)
+    optimizers = [torch.optim.Adam(m.parameters(), lr=LR, weight_decay=5e-4) for m in (encoder, head)]
+    lb = loader_batch(b, size)
+    names = ("original", "flipped", "rotated")
+    batch = torch_batch(
+        {
+            "views": np.stack([lb[n] for n in names]),
+            "angles": np.stack([lb[f"angles_{n}"] for n in names]),
+            "positive": lb["positive"],
+        }
+    )
+    batch = {k: v.contiguous(memory_format=memory_format) if v.ndim == 4 else v for k, v in batch.items()}
+    autocast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if bf16 else contextlib.nullcontext
+
+    def run():
+        with autocast():
+            torch_step(encoder, head, optimizers, batch)  # ends with .item(): synchronised
+
+    return run
+
+
+# ------------------------------------------------------------------------------------------------- inference
+
+
+def jax_inference(arch: str, size: int, b: int, trees=None, fold_batch_norm: bool = True):
+    """(run, compile_seconds): run() predicts the viewpoints of b crops with pcjax.model.predict."""
+    import time
+
+    import jax
+
+    from pcjax import fold, model
+
+    params, state = trees if trees is not None else model.init(jax.random.key(0), arch)
+    if fold_batch_norm:
+        params, state = fold.fold_model(params, state)
+    params, state = jax.device_put((params, state))
+    images = jax.device_put(loader_batch(b, size)["original"])
+
+    def run():
+        model.predict(params, state, images).block_until_ready()
+
+    start = time.perf_counter()
+    run()
+    return run, time.perf_counter() - start
+
+
+class _TorchPredictor:
+    """encoder.features + head as one module returning a tuple (torch.jit.trace wants tensors out)."""
+
+    def __new__(cls, encoder, head):
+        import torch
+
+        class Predictor(torch.nn.Module):
+            def __init__(self):
+                super().__init__()
+                self.encoder, self.head = encoder, head
+
+            def forward(self, x):
+                outputs = self.head(self.encoder.features(x))
+                return tuple(outputs[k] for k in sorted(outputs))
+
+        return Predictor().eval()
+
+
+def torch_inference(arch: str, size: int, b: int, *, mode: str = "eager", models=None):
+    """run() computes the head outputs of b crops: mode "eager" (NCHW), "channels_last" or "jit.freeze"."""
+    import torch
+
+    from tests.support.torch_recipe import torch_batch
+
+    encoder, head = models if models is not None else torch_models(arch)
+    predictor = _TorchPredictor(encoder.eval(), head.eval())
+    x = torch_batch({"views": loader_batch(b, size)["original"][None], "angles": np.zeros((1, b, 3), np.float32),
+                     "positive": np.zeros((1, 1, 1, 3), np.float32)})["views"]  # fmt: skip
+    if mode == "channels_last":
+        predictor = predictor.to(memory_format=torch.channels_last)
+        x = x.contiguous(memory_format=torch.channels_last)
+    elif mode == "jit.freeze":
+        with torch.no_grad():
+            predictor = torch.jit.freeze(torch.jit.trace(predictor, x))
+    elif mode != "eager":
+        raise ValueError(f"unknown torch inference mode {mode!r}")
+
+    def run():
+        with torch.inference_mode():
+            predictor(x)
+
+    for _ in range(2 if mode == "jit.freeze" else 1):  # the TorchScript executor optimises on its first calls
+        run()
+    return run
