@@ -27,8 +27,9 @@ def test_two_processes_train_like_one_process_with_two_devices(tmp_path, tmp_pat
     data = tmp_path / "set"
     synthetic.build_dataset(data, images=40, seed=2, size=48)
     common = ["--dataset", "synthetic", "--data-root", str(data), *RUN]
+    # every process gets an XLA_FLAGS of its own, so pcjax leaves them all on the same convolution kernels
     two_devices = subprocess_env(tmp_path_factory, XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    one_device = {k: v for k, v in two_devices.items() if k != "XLA_FLAGS"}
+    one_device = {**two_devices, "XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
     address = f"localhost:{free_port()}"
     second_host = {**one_device, "JAX_COORDINATOR_ADDRESS": address, "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "1"}
     runs = {  # process 0 gets the multi-host settings as flags, process 1 as environment variables
