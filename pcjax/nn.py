@@ -51,9 +51,35 @@ def conv_impl(kernel_hw, out_hw, backend: str | None = None) -> str:
     return "xla"
 
 
+@jax.custom_vjp
 def _contract_channels(x, matrix):
-    """(N, H, W, K) x (K, C) -> (N, H, W, C): one dot_general (no reshape, no jnp wrapper in the jaxpr)."""
-    return jax.lax.dot_general(x, matrix, (((x.ndim - 1,), (0,)), ((), ())))
+    """(N, H, W, K) x (K, C) -> (N, H, W, C) as one (N·H·W, K) @ (K, C) product.
+
+    The backward pass is written out as two more 2-D products, dx = dy @ matrixᵀ and dmatrix = xᵀ @ dy (one
+    dot_general contracting the N·H·W rows of both): autodiff's own transposes of a 4-D dot_general made XLA's CPU
+    backend materialise a transposed copy of dy, fused into batch norm's backward, for every weight gradient
+    (about 30 % of a ResNet-50 training step's time in the profile of benchmarks/README.md)."""
+    return _matmul_rows(x, matrix)
+
+
+def _matmul_rows(x, matrix):
+    rows = x.reshape(-1, x.shape[-1])
+    return jax.lax.dot_general(rows, matrix, (((1,), (0,)), ((), ()))).reshape(*x.shape[:-1], matrix.shape[1])
+
+
+def _contract_channels_fwd(x, matrix):
+    return _matmul_rows(x, matrix), (x, matrix)
+
+
+def _contract_channels_bwd(residuals, dy):
+    x, matrix = residuals
+    dy_rows = dy.reshape(-1, dy.shape[-1])
+    dx = jax.lax.dot_general(dy_rows, matrix, (((1,), (1,)), ((), ()))).reshape(x.shape)
+    dmatrix = jax.lax.dot_general(x.reshape(-1, x.shape[-1]), dy_rows, (((0,), (0,)), ((), ())))
+    return dx, dmatrix.astype(matrix.dtype)
+
+
+_contract_channels.defvjp(_contract_channels_fwd, _contract_channels_bwd)
 
 
 def _pad_hw(x, padding: int):
