@@ -35,4 +35,4 @@ test-explore: $(VENV)/.dev
 	HYPOTHESIS_PROFILE=explore $(PYTEST) -m "not slow"
 
 bench: $(VENV)/.dev
-	$(PY) benchmarks/run_all.py
+	$(PY) -m benchmarks --json runs/bench.json --markdown runs/bench.md

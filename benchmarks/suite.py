@@ -310,10 +310,11 @@ def main(argv=None) -> int:
     report["wall_s"] = time.perf_counter() - started
     table = markdown(report)
     print(f"\n{table}\n(total {report['wall_s']:.0f} s)")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(report, f, indent=1)
-    if args.markdown:
-        with open(args.markdown, "w") as f:
-            f.write(table)
+    from pcjax.files import atomic_write_bytes
+
+    for path, text in ((args.json, json.dumps(report, indent=1)), (args.markdown, table)):
+        if path:
+            os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+            atomic_write_bytes(path, text.encode())
+            print(f"wrote {path}")
     return 0

@@ -1,6 +1,6 @@
 """PyTorch version of the PoseContrast training recipe (the reference train.py semantics), written from the paper
 and DESIGN.md independently of pcjax: the comparison side of tests/test_train_step.py and of
-benchmarks/bench_train_step.py.
+benchmarks/workloads.py.
 
 Bins and angle loss in the reference's bin coordinates, PoseNCE with float64 rotations (exact 0 distance on the
 diagonal), torch Adam with weight_decay, batch norm in train mode for both encoder passes (the positives' pass

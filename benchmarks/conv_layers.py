@@ -1,0 +1,116 @@
+"""Where a ResNet-50 train step's time goes on the CPU: its convolution shapes one by one, forward and backward,
+pcjax's paths against PyTorch (channels_last, the faster torch layout on the CPU), same inputs, same process.
+
+    python -m benchmarks.conv_layers [--batch 32] [--reps 5]
+
+Rows are the distinct convolutions of ResNet-50 at 224 px (torchvision v1.5 layout: the stride sits on the 3x3);
+per row the median milliseconds of the forward pass and of the backward pass (both gradients, d/dx and d/dweight)
+for every pcjax path that applies ("xla": lax.conv_general_dilated; "dot": 1x1 as slice + matmul; "patches":
+shifted slices + matmul) and for torch. The path pcjax picks on this backend is marked with *.
+"""
+
+import argparse
+import os
+import statistics
+import time
+
+import numpy as np
+
+# (input side, C_in, C_out, kernel, stride): the convolutions that carry ResNet-50's FLOPs at 224 px
+LAYERS = (
+    (56, 64, 64, 3, 1),
+    (28, 128, 128, 3, 1),
+    (14, 256, 256, 3, 1),
+    (7, 512, 512, 3, 1),
+    (56, 128, 128, 3, 2),
+    (28, 256, 256, 3, 2),
+    (56, 256, 64, 1, 1),
+    (56, 64, 256, 1, 1),
+    (14, 1024, 256, 1, 1),
+    (56, 256, 512, 1, 2),
+)
+
+
+def median_seconds(fn, reps: int) -> float:
+    fn()
+    times = []
+    for _ in range(reps):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def jax_timings(x, w, cotangent, stride: int, padding: int, impl: str, reps: int):
+    """(forward s, backward s) of pcjax.nn.conv2d with `impl`; backward = both gradients given the cotangent."""
+    import jax
+
+    from pcjax import nn
+
+    def conv(x, w):
+        return nn.conv2d(x, w, stride=stride, padding=padding, impl=impl)
+
+    forward = jax.jit(conv)
+    grads = jax.jit(lambda x, w: jax.vjp(conv, x, w)[1](cotangent))
+    fwd = median_seconds(lambda: jax.block_until_ready(forward(x, w)), reps)
+    both = median_seconds(lambda: jax.block_until_ready(grads(x, w)), reps)
+    return fwd, max(both - fwd, 0.0)  # vjp re-runs the forward pass
+
+
+def torch_timings(x, w, cotangent, stride: int, padding: int, reps: int):
+    import torch
+
+    xt = torch.tensor(x).permute(0, 3, 1, 2).contiguous(memory_format=torch.channels_last).requires_grad_()
+    wt = torch.tensor(w).permute(3, 2, 0, 1).contiguous().requires_grad_()
+    gt = torch.tensor(cotangent).permute(0, 3, 1, 2).contiguous(memory_format=torch.channels_last)
+
+    def forward():
+        with torch.no_grad():
+            torch.nn.functional.conv2d(xt, wt, stride=stride, padding=padding)
+
+    def forward_backward():
+        y = torch.nn.functional.conv2d(xt, wt, stride=stride, padding=padding)
+        torch.autograd.grad(y, (xt, wt), gt)
+
+    fwd = median_seconds(forward, reps)
+    return fwd, max(median_seconds(forward_backward, reps) - fwd, 0.0)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--batch", type=int, default=32, help="images (32: the paper's B = 8 originals x 4 views)")
+    parser.add_argument("--reps", type=int, default=5)
+    args = parser.parse_args(argv)
+
+    import torch
+
+    import pcjax
+    from pcjax import nn
+
+    torch.set_num_threads(len(os.sched_getaffinity(0)))
+    flags = pcjax.platform.settings()["XLA_FLAGS"]
+    print(f"XLA_FLAGS: {flags}; batch {args.batch}; torch channels_last, {torch.get_num_threads()} threads")
+    print(f"{'layer':>26} | {'path':>8} {'fwd ms':>7} {'bwd ms':>7} | {'torch fwd':>9} {'bwd':>5} | time / torch")
+    rng = np.random.default_rng(0)
+    for side, cin, cout, k, stride in LAYERS:
+        padding = k // 2
+        x = rng.standard_normal((args.batch, side, side, cin)).astype(np.float32)
+        w = (rng.standard_normal((k, k, cin, cout)) / np.sqrt(k * k * cin)).astype(np.float32)
+        out = nn.conv_output_hw((side, side), (k, k), stride=stride, padding=padding)
+        cotangent = rng.standard_normal((args.batch, *out, cout)).astype(np.float32)
+        chosen = nn.conv_impl((k, k), out)
+        t_fwd, t_bwd = torch_timings(x, w, cotangent, stride, padding, args.reps)
+        name = f"{side}x{side}x{cin}->{cout} {k}x{k}/{stride}"
+        for impl in ("xla", "dot", "patches") if k == 1 else ("xla", "patches"):
+            fwd, bwd = jax_timings(x, w, cotangent, stride, padding, impl, args.reps)
+            mark = "*" if impl == chosen else " "
+            print(
+                f"{name:>26} | {impl + mark:>8} {fwd * 1e3:7.1f} {bwd * 1e3:7.1f} |"
+                f" {t_fwd * 1e3:9.1f} {t_bwd * 1e3:5.1f} | {(fwd + bwd) / (t_fwd + t_bwd):.2f}"
+            )
+            name = ""
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,65 @@
+"""The benchmark suite's bookkeeping (no timings are asserted): interleaved repetitions, paired ratios and the
+Markdown table, on fake timings; and that its workloads build and run one step at a tiny size."""
+
+import numpy as np
+import pytest
+
+from benchmarks import suite
+
+
+def test_alternate_interleaves_and_rotates_who_goes_first():
+    calls = []
+    runs = {name: (lambda name=name: calls.append(name)) for name in ("a", "b", "c")}
+    times = suite.alternate(runs, reps=3)
+    assert calls == ["a", "b", "c", "b", "c", "a", "c", "a", "b"]
+    assert {name: len(ts) for name, ts in times.items()} == {"a": 3, "b": 3, "c": 3}
+
+
+def test_summarise_pairs_each_repetition_with_the_reference():
+    times = {"torch eager": [2.0, 4.0, 3.0], "pcjax": [1.0, 4.0, 1.0]}
+    rows = {r["name"]: r for r in suite.summarise(times, items=8, reference="torch eager", unit="img/s")}
+    assert rows["pcjax"]["ratio"] == 2.0  # median of the per-repetition ratios 2, 1, 3 (not 3 / 1)
+    assert (rows["pcjax"]["ratio_min"], rows["pcjax"]["ratio_max"]) == (1.0, 3.0)
+    assert rows["torch eager"]["throughput"] == 8 / 3.0 and "ratio" not in rows["torch eager"]
+
+
+def _fake_report():
+    times = {"pcjax": [1.0, 1.2, 1.1], "torch eager": [1.5, 1.5, 1.6], "torch channels_last": [1.0, 1.1, 0.9]}
+    rows = suite.summarise(times, 8, "torch eager", "originals/s")
+    for row in rows:
+        if not row["name"].startswith("pcjax"):
+            paired = [t / p for p, t in zip(times["pcjax"], times[row["name"]], strict=True)]
+            row["pcjax_ratio"], row["pcjax_ratio_min"], row["pcjax_ratio_max"] = (
+                float(np.median(paired)), min(paired), max(paired))  # fmt: skip
+    machine = {"date": "2026-12-13", "cpu": {"model": "Test CPU", "cores": 2, "flags": ["avx2"]}, "jax": "0",
+               "torch": "0", "torch_threads": 2, "pcjax_settings": {"XLA_FLAGS": None},
+               "load_average_at_start": (0.1, 0.1, 0.1)}  # fmt: skip
+    compile_fig = {"figure": "compile", "arch": "resnet50", "size": 224, "batch": 8,
+                   "warm": {"trace_lower_s": 1.0, "compile_s": 0.5}}  # fmt: skip
+    train_fig = {"figure": "train", "arch": "resnet50", "size": 224, "batch": 8, "rows": rows}
+    return {"machine": machine, "figures": [train_fig, compile_fig]}
+
+
+def test_markdown_table_has_a_row_per_torch_variant_with_pcjax_over_torch():
+    table = suite.markdown(_fake_report())
+    lines = [line for line in table.splitlines() if line.startswith("| train step")]
+    assert len(lines) == 2
+    eager, channels_last = lines
+    # paired per repetition: eager 1.5/1.0, 1.5/1.2, 1.6/1.1; channels_last 1.0/1.0, 1.1/1.2, 0.9/1.1
+    assert eager.endswith(": torch eager | 7.27 originals/s | 5.33 | 1.45 (1.25-1.50) |")
+    assert channels_last.endswith("| 0.92 (0.82-1.00) |") and "torch channels_last" in channels_last
+    assert "| compile train step resnet50 224 px B=8, warm cache | 1.5 s" in table
+    assert "Test CPU, 2 cores (avx2)" in table
+
+
+@pytest.mark.slow
+def test_workloads_run_one_step_of_each_framework_at_a_tiny_size():
+    from benchmarks import workloads
+
+    models = workloads.torch_models("resnet18")
+    step, _ = workloads.jax_train_step("resnet18", 32, 2, trees=workloads.jax_trees(*models))
+    step()
+    workloads.torch_train_step("resnet18", 32, 2, models=models)()
+    infer, _ = workloads.jax_inference("resnet18", 32, 2, trees=workloads.jax_trees(*models))
+    infer()
+    workloads.torch_inference("resnet18", 32, 2, mode="jit.freeze", models=models)()
