@@ -4,6 +4,7 @@ Training is replaced by a stub that writes the eval.json a real run writes, so t
 learning itself is checked by tests/test_learning.py.
 """
 
+import dataclasses
 import json
 import os
 
@@ -54,3 +55,12 @@ def test_variants_change_only_what_they_name():
     assert changed["angle + InfoNCE"] == {"info_nce", "out"}
     assert changed["angle + PoseNCE sqrt"] == {"weighting", "out"}
     assert changed["PoseNCE linear, no flip / rotation"] == {"flip", "rot", "out"}
+
+
+def test_with_epochs_moves_the_lr_step_in_proportion():
+    base = dataclasses.replace(RECIPES["demo"], epochs=16, lr_step=12)
+    assert (ablation.with_epochs(base, 8).epochs, ablation.with_epochs(base, 8).lr_step) == (8, 6)
+    assert ablation.with_epochs(base, 1).lr_step == 1  # never 0 (0 means no step) and never past the last epoch
+    assert ablation.with_epochs(dataclasses.replace(base, lr_step=0), 4).lr_step == 0
+    changed = {k for k, v in ablation.with_epochs(base, 8).as_dict().items() if v != base.as_dict()[k]}
+    assert changed == {"epochs", "lr_step"}

@@ -1,12 +1,13 @@
 """The paper's loss ablation (its Table 5) repeated on the built-in synthetic benchmark, over several seeds.
 
-    python -m pcjax.experiments.ablation --out runs/ablation            # 6 variants x 3 seeds
-    python -m pcjax.experiments.ablation --out runs/ablation --quick    # 1 seed, fewer steps
+    python -m pcjax.experiments.ablation --out runs/ablation            # 6 variants x 3 seeds, about 1 h
+    python -m pcjax.experiments.ablation --out runs/ablation --quick    # 1 seed, 2 epochs, about 5 min
 
-Every variant trains from the same recipe (the demo's, `pcjax.config.RECIPES["demo"]`, or --recipe) on the same
-data for the same number of steps, and is evaluated on the seen and the unseen (held-out) classes. Runs go to
-OUT/runs/<variant>-seed<k>/ (each a normal training run folder: logs, curves.png, eval.json); an interrupted
-ablation started again continues the unfinished run from its newest checkpoint and skips the finished ones.
+Every variant trains from the same recipe (the demo's, `pcjax.config.RECIPES["demo"]`, shortened to EPOCHS with
+its lr step moved in proportion; or --recipe, --epochs) on the same data for the same number of steps, and is
+evaluated on the seen and the unseen (held-out) classes. Runs go to OUT/runs/<variant>-seed<k>/ (each a normal
+training run folder: logs, curves.png, eval.json); an interrupted ablation started again continues the unfinished
+run from its newest checkpoint and skips the finished ones.
 Writes OUT/ablation.md (seen and unseen Acc30 / MedErr, mean ± standard deviation over seeds, beside the
 paper's Table 5), OUT/ablation.json, OUT/ablation.png (bars with error bars) and OUT/curves.png (every run's
 validation Acc30 per epoch).
@@ -33,6 +34,17 @@ VARIANTS = {
     "PoseNCE linear, no flip / rotation": ({"flip": False, "rot": 0.0}, None),
 }
 GROUPS = ("seen", "unseen")
+EPOCHS = 6  # per run: 6 variants x 3 seeds x about 3 minutes (ResNet-18, 32 px) is about an hour on 2 CPU cores
+QUICK_EPOCHS = 2
+
+
+def with_epochs(base: configs.TrainConfig, epochs: int) -> configs.TrainConfig:
+    """The recipe shortened (or lengthened) to `epochs`, its lr step moved in proportion (lr / 10 for the last
+    quarter of the demo's epochs stays the last quarter)."""
+    if not base.lr_step:
+        return dataclasses.replace(base, epochs=epochs)
+    step = min(max(round(base.lr_step * epochs / base.epochs), 1), epochs)
+    return dataclasses.replace(base, epochs=epochs, lr_step=step)
 
 
 def run_name(variant: str, seed: int) -> str:
@@ -191,16 +203,17 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default=os.path.join("runs", "ablation"), help="ablation folder")
     parser.add_argument("--recipe", default="demo", choices=sorted(configs.RECIPES), help="base recipe")
     parser.add_argument("--seeds", type=int, help="seeds per variant (default 3; --quick: 1)")
-    parser.add_argument("--epochs", type=int, help="epochs of every run (default: the recipe's)")
-    parser.add_argument("--quick", action="store_true", help="1 seed and 2 epochs: a check that it all runs")
+    parser.add_argument(
+        "--epochs", type=int, help=f"epochs of every run (default: {EPOCHS} with the demo recipe, else the recipe's)"
+    )
+    parser.add_argument("--quick", action="store_true", help=f"1 seed, {QUICK_EPOCHS} epochs: a check that it runs")
     args = parser.parse_args(argv)
     seeds = args.seeds or (1 if args.quick else 3)
-    epochs = args.epochs or (2 if args.quick else None)
-    base = configs.RECIPES[args.recipe]
-    if epochs:
-        base = dataclasses.replace(base, epochs=epochs, lr_step=min(base.lr_step or epochs, epochs))
-    if seeds < 1:
-        parser.error("--seeds must be >= 1")
+    recipe = configs.RECIPES[args.recipe]
+    epochs = args.epochs or (QUICK_EPOCHS if args.quick else EPOCHS if args.recipe == "demo" else recipe.epochs)
+    if seeds < 1 or epochs < 1:
+        parser.error("--seeds and --epochs must be >= 1")
+    base = with_epochs(recipe, epochs)
     try:
         run_ablation(base, args.out, seeds)
     except (ValueError, OSError) as error:
