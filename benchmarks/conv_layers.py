@@ -42,7 +42,8 @@ def median_seconds(fn, reps: int) -> float:
 
 
 def jax_timings(x, w, cotangent, stride: int, padding: int, impl: str, reps: int):
-    """(forward s, backward s) of pcjax.nn.conv2d with `impl`; backward = both gradients given the cotangent."""
+    """(forward s, backward s) of pcjax.nn.conv2d with `impl`; backward = both gradients given the cotangent (the
+    convolution is linear, so its VJP needs no forward pass and XLA leaves it out)."""
     import jax
 
     from pcjax import nn
@@ -51,10 +52,10 @@ def jax_timings(x, w, cotangent, stride: int, padding: int, impl: str, reps: int
         return nn.conv2d(x, w, stride=stride, padding=padding, impl=impl)
 
     forward = jax.jit(conv)
-    grads = jax.jit(lambda x, w: jax.vjp(conv, x, w)[1](cotangent))
+    grads = jax.jit(lambda x, w, cotangent: jax.vjp(conv, x, w)[1](cotangent))
+    x, w, cotangent = jax.device_put((x, w, cotangent))  # on the device once, as activations are
     fwd = median_seconds(lambda: jax.block_until_ready(forward(x, w)), reps)
-    both = median_seconds(lambda: jax.block_until_ready(grads(x, w)), reps)
-    return fwd, max(both - fwd, 0.0)  # vjp re-runs the forward pass
+    return fwd, median_seconds(lambda: jax.block_until_ready(grads(x, w, cotangent)), reps)
 
 
 def torch_timings(x, w, cotangent, stride: int, padding: int, reps: int):
