@@ -150,16 +150,16 @@ def flag_of(f: dataclasses.Field) -> str:
 PAPER = TrainConfig()
 RECIPES = {
     # ResNet-18 from scratch on the built-in synthetic set at 32 px, a higher learning rate for random weights,
-    # lr / 10 for the last epoch; about 5 minutes on 2 CPU cores.
+    # lr / 10 for the last 5 of 18 epochs; about 9 minutes on 2 CPU cores (docs/demo.md has the trials behind it).
     "demo": dataclasses.replace(
         PAPER,
         dataset="synthetic",
         data_root=os.path.join("data", "synthetic"),
         arch="resnet18",
-        epochs=6,
+        epochs=18,
         lr=1e-3,
         lr_feat=1e-3,
-        lr_step=5,
+        lr_step=14,
         image_size=32,
         out=os.path.join("runs", "demo"),
         workers=2,
