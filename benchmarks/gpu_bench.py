@@ -23,20 +23,12 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
+from benchmarks.workloads import loader_batch  # noqa: E402  (numpy only; after the path is set)
+
 ARCH, SIZE = "resnet50", 224
 RECIPE_BATCH = int(os.environ.get("GPU_BENCH_BATCH", 32))  # the env variables and --arch / --size: CPU smoke tests
 PASCAL3D_TRAIN_OBJECTS, EPOCHS = 28_648, 15
 INFER_BATCH = int(os.environ.get("GPU_BENCH_INFER_BATCH", 256))
-
-
-def loader_batch(b, size=None, seed=0):
-    size = size or SIZE
-    rng = np.random.default_rng(seed)
-    names = ("original", "flipped", "rotated", "positive")
-    batch = {n: rng.normal(size=(b, size, size, 3)).astype(np.float32) for n in names}
-    low, high = np.array([0.0, -85.0, -175.0]), np.array([360.0, 85.0, 175.0])
-    batch.update({f"angles_{n}": rng.uniform(low, high, size=(b, 3)).astype(np.float32) for n in names[:3]})
-    return batch
 
 
 def timed(run, steps):
@@ -59,7 +51,7 @@ def _jax_step(b, precision):
     from pcjax import model
 
     params, state = jax.jit(model.init, static_argnums=1)(jax.random.key(0), ARCH)
-    lb = loader_batch(b)
+    lb = loader_batch(b, SIZE)
     names = ("original", "flipped", "rotated")
     batch = {"views": np.stack([lb[n] for n in names]), "angles": np.stack([lb[f"angles_{n}"] for n in names]),
              "positive": lb["positive"]}  # fmt: skip
@@ -131,7 +123,7 @@ def _jax_inference(b, precision):
     params, state = fold.fold_model(params, state)
     dtype = {"f32": jnp.float32, "bf16": jnp.bfloat16}[precision]
     params = jax.tree.map(lambda x: x.astype(dtype) if x.dtype == jnp.float32 else x, params)
-    images = jax.device_put(loader_batch(b)["original"].astype(dtype))
+    images = jax.device_put(loader_batch(b, SIZE)["original"].astype(dtype))
     predict = jax.jit(lambda p, s, x: model.apply(p, s, x, train=False)[0])
 
     def run():
@@ -199,7 +191,7 @@ def _torch_step(b, precision):
     fmt = torch.channels_last if precision == "bf16" else torch.contiguous_format
     encoder = encoder.to(memory_format=fmt)
     optimizers = [torch.optim.Adam(m.parameters(), lr=1e-4, weight_decay=5e-4) for m in (encoder, head)]
-    lb = loader_batch(b)
+    lb = loader_batch(b, SIZE)
     names = ("original", "flipped", "rotated")
     batch = torch_batch(
         {
@@ -230,7 +222,8 @@ def _torch_inference(b, precision):
     head = random_head(encoder.feature_dim, seed=1).cuda().eval()
     fmt = torch.channels_last if precision == "bf16" else torch.contiguous_format
     encoder = encoder.to(memory_format=fmt)
-    x = torch.from_numpy(loader_batch(b)["original"].transpose(0, 3, 1, 2).copy()).cuda().contiguous(memory_format=fmt)
+    nchw = loader_batch(b, SIZE)["original"].transpose(0, 3, 1, 2).copy()
+    x = torch.from_numpy(nchw).cuda().contiguous(memory_format=fmt)
 
     def run():
         with torch.inference_mode(), torch.autocast("cuda", dtype=torch.bfloat16, enabled=precision == "bf16"):

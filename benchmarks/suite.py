@@ -86,6 +86,17 @@ def summarise(times: dict, items: int, reference: str, unit: str) -> list:
     return rows
 
 
+def pcjax_ratios(rows: list, times: dict) -> list:
+    """Give every PyTorch row pcjax's throughput over its own: "pcjax_ratio" (median of the per-repetition ratios,
+    its time / pcjax's time), "pcjax_ratio_min", "pcjax_ratio_max". Returns rows (changed in place)."""
+    for row in rows:
+        if not row["name"].startswith("pcjax"):
+            paired = [t / p for p, t in zip(times["pcjax"], times[row["name"]], strict=True)]
+            row["pcjax_ratio"], row["pcjax_ratio_min"], row["pcjax_ratio_max"] = (
+                statistics.median(paired), min(paired), max(paired))  # fmt: skip
+    return rows
+
+
 def _print_rows(title, rows, load_before):
     print(f"\n{title}  (load average before: {load_before:.2f}, after: {os.getloadavg()[0]:.2f})")
     for r in rows:
@@ -97,6 +108,10 @@ def _print_rows(title, rows, load_before):
             f"({r['min_s']:.3f}-{r['max_s']:.3f}){ratio}",
             flush=True,
         )
+    for r in rows:
+        if "pcjax_ratio" in r:
+            spread = f"{r['pcjax_ratio_min']:.2f}-{r['pcjax_ratio_max']:.2f}"
+            print(f"    pcjax / {r['name']}: {r['pcjax_ratio']:.2f} ({spread})")
 
 
 def train_figure(arch, size, b, reps, *, extras=False) -> dict:
@@ -118,18 +133,8 @@ def train_figure(arch, size, b, reps, *, extras=False) -> dict:
         if not name.startswith("pcjax"):
             run()
     times = alternate(runs, reps)
-    rows = summarise(times, b, "torch eager", "originals/s")
-    for row in rows:  # every torch row also against pcjax: pcjax throughput / that row's
-        if not row["name"].startswith("pcjax"):
-            paired = [t / p for p, t in zip(times["pcjax"], times[row["name"]], strict=True)]
-            row["pcjax_ratio"], row["pcjax_ratio_min"], row["pcjax_ratio_max"] = (
-                statistics.median(paired), min(paired), max(paired))  # fmt: skip
-    title = f"train step, {arch} {size}px, B = {b} originals ({4 * b} encoder images)"
-    _print_rows(title, rows, load_before)
-    for row in rows:
-        if "pcjax_ratio" in row:
-            print(f"    pcjax / {row['name']}: {row['pcjax_ratio']:.2f} ({row['pcjax_ratio_min']:.2f}-"
-                  f"{row['pcjax_ratio_max']:.2f})")  # fmt: skip
+    rows = pcjax_ratios(summarise(times, b, "torch eager", "originals/s"), times)
+    _print_rows(f"train step, {arch} {size}px, B = {b} originals ({4 * b} encoder images)", rows, load_before)
     return {"figure": "train", "arch": arch, "size": size, "batch": b, "rows": rows, "first_call_s": compile_s,
             "load_before": load_before, "load_after": os.getloadavg()[0]}  # fmt: skip
 
@@ -145,20 +150,8 @@ def inference_figure(arch, size, b, reps) -> dict:
     for mode in ("eager", "channels_last", "jit.freeze"):
         runs[f"torch {mode}"] = w.torch_inference(arch, size, b, mode=mode, models=w.torch_models(arch))
     times = alternate(runs, reps)
-    rows = summarise(times, b, "pcjax", "images/s")
-    for row in rows:  # express every ratio as pcjax / torch row (throughput)
-        if "ratio" in row:
-            row["pcjax_ratio"], row["pcjax_ratio_min"], row["pcjax_ratio_max"] = (
-                row.pop("ratio"), row.pop("ratio_min"), row.pop("ratio_max"))  # fmt: skip
-            row["pcjax_ratio"], row["pcjax_ratio_min"], row["pcjax_ratio_max"] = (
-                1 / row["pcjax_ratio"], 1 / row["pcjax_ratio_max"], 1 / row["pcjax_ratio_min"])  # fmt: skip
-            row.pop("ratio_vs")
-    title = f"inference (eval, batch norm folded on the pcjax side), {arch} {size}px, B = {b}"
-    _print_rows(title, rows, load_before)
-    for row in rows:
-        if "pcjax_ratio" in row:
-            print(f"    pcjax / {row['name']}: {row['pcjax_ratio']:.2f} ({row['pcjax_ratio_min']:.2f}-"
-                  f"{row['pcjax_ratio_max']:.2f})")  # fmt: skip
+    rows = pcjax_ratios(summarise(times, b, "torch eager", "images/s"), times)
+    _print_rows(f"inference (eval, batch norm folded on the pcjax side), {arch} {size}px, B = {b}", rows, load_before)
     return {"figure": "inference", "arch": arch, "size": size, "batch": b, "rows": rows, "first_call_s": first,
             "load_before": load_before, "load_after": os.getloadavg()[0]}  # fmt: skip
 

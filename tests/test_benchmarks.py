@@ -1,7 +1,6 @@
 """The benchmark suite's bookkeeping (no timings are asserted): interleaved repetitions, paired ratios and the
 Markdown table, on fake timings; and that its workloads build and run one step at a tiny size."""
 
-import numpy as np
 import pytest
 
 from benchmarks import suite
@@ -25,12 +24,7 @@ def test_summarise_pairs_each_repetition_with_the_reference():
 
 def _fake_report():
     times = {"pcjax": [1.0, 1.2, 1.1], "torch eager": [1.5, 1.5, 1.6], "torch channels_last": [1.0, 1.1, 0.9]}
-    rows = suite.summarise(times, 8, "torch eager", "originals/s")
-    for row in rows:
-        if not row["name"].startswith("pcjax"):
-            paired = [t / p for p, t in zip(times["pcjax"], times[row["name"]], strict=True)]
-            row["pcjax_ratio"], row["pcjax_ratio_min"], row["pcjax_ratio_max"] = (
-                float(np.median(paired)), min(paired), max(paired))  # fmt: skip
+    rows = suite.pcjax_ratios(suite.summarise(times, 8, "torch eager", "originals/s"), times)
     machine = {"date": "2026-12-13", "cpu": {"model": "Test CPU", "cores": 2, "flags": ["avx2"]}, "jax": "0",
                "torch": "0", "torch_threads": 2, "pcjax_settings": {"XLA_FLAGS": None},
                "load_average_at_start": (0.1, 0.1, 0.1)}  # fmt: skip
