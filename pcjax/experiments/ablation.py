@@ -1,6 +1,6 @@
 """The paper's loss ablation (its Table 5) repeated on the built-in synthetic benchmark, over several seeds.
 
-    python -m pcjax.experiments.ablation --out runs/ablation            # 6 variants x 3 seeds, about 1 h
+    python -m pcjax.experiments.ablation --out runs/ablation            # 6 variants x 3 seeds, about 45 min
     python -m pcjax.experiments.ablation --out runs/ablation --quick    # 1 seed, 2 epochs, about 5 min
 
 Every variant trains from the same recipe (the demo's, `pcjax.config.RECIPES["demo"]`, shortened to EPOCHS with
@@ -34,7 +34,7 @@ VARIANTS = {
     "PoseNCE linear, no flip / rotation": ({"flip": False, "rot": 0.0}, None),
 }
 GROUPS = ("seen", "unseen")
-EPOCHS = 6  # per run: 6 variants x 3 seeds x about 3 minutes (ResNet-18, 32 px) is about an hour on 2 CPU cores
+EPOCHS = 6  # per run: 6 variants x 3 seeds x about 2.4 minutes (ResNet-18, 32 px): about 45 minutes on 2 CPU cores
 QUICK_EPOCHS = 2
 
 
