@@ -17,13 +17,11 @@ import statistics
 import sys
 import time
 
-import numpy as np
-
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
-from benchmarks.workloads import loader_batch  # noqa: E402  (numpy only; after the path is set)
+from benchmarks.workloads import loader_batch, recipe_batch, torch_train_step  # noqa: E402  (after the path)
 
 ARCH, SIZE = "resnet50", 224
 RECIPE_BATCH = int(os.environ.get("GPU_BENCH_BATCH", 32))  # the env variables and --arch / --size: CPU smoke tests
@@ -40,6 +38,11 @@ def timed(run, steps):
     return statistics.median(times)
 
 
+def train_row(precision: str, batch: int, step_s: float, **extra) -> dict:
+    """One train-step record of the JSON report (extra: compile_s, peak_bytes where measured)."""
+    return {"precision": precision, "batch": batch, "step_s": step_s, "originals_per_s": batch / step_s, **extra}
+
+
 # ------------------------------------------------------------------------------------------------------- JAX
 
 
@@ -51,10 +54,7 @@ def _jax_step(b, precision):
     from pcjax import model
 
     params, state = jax.jit(model.init, static_argnums=1)(jax.random.key(0), ARCH)
-    lb = loader_batch(b, SIZE)
-    names = ("original", "flipped", "rotated")
-    batch = {"views": np.stack([lb[n] for n in names]), "angles": np.stack([lb[f"angles_{n}"] for n in names]),
-             "positive": lb["positive"]}  # fmt: skip
+    batch = recipe_batch(b, SIZE)
     try:
         import optax  # noqa: F401
 
@@ -140,8 +140,7 @@ def run_jax(steps):
     for precision in ("f32", "bf16"):
         run, compile_s, peak, limit = _jax_step(RECIPE_BATCH, precision)
         sec = timed(run, steps)
-        out["train"].append({"precision": precision, "batch": RECIPE_BATCH, "step_s": sec, "compile_s": compile_s,
-                             "originals_per_s": RECIPE_BATCH / sec, "peak_bytes": peak})  # fmt: skip
+        out["train"].append(train_row(precision, RECIPE_BATCH, sec, compile_s=compile_s, peak_bytes=peak))
         print(
             f"jax train {precision} B={RECIPE_BATCH}: {RECIPE_BATCH / sec:8.1f} originals/s "
             f"({4 * RECIPE_BATCH / sec:.0f} encoder img/s), compile {compile_s:.0f} s, peak {peak}",
@@ -161,8 +160,7 @@ def run_jax(steps):
                         raise
                     fill = fill // 2 // 32 * 32
             if fill > RECIPE_BATCH:
-                out["train"].append({"precision": precision, "batch": fill, "step_s": sec, "compile_s": compile_s,
-                                     "originals_per_s": fill / sec, "peak_bytes": peak2})  # fmt: skip
+                out["train"].append(train_row(precision, fill, sec, compile_s=compile_s, peak_bytes=peak2))
                 print(
                     f"jax train {precision} B={fill} (fills the card): {fill / sec:8.1f} originals/s "
                     f"({4 * fill / sec:.0f} encoder img/s)",
@@ -179,35 +177,13 @@ def run_jax(steps):
 
 
 def _torch_step(b, precision):
-    import contextlib
-
-    import torch
-
+    """run(): one step of the PyTorch recipe on the GPU (bf16: autocast + channels_last), warmed up."""
     from tests.support.torch_models import random_head, random_resnet
-    from tests.support.torch_recipe import torch_batch, torch_step
 
-    encoder = random_resnet(ARCH, seed=0).cuda()
-    head = random_head(encoder.feature_dim, seed=1).cuda()
-    fmt = torch.channels_last if precision == "bf16" else torch.contiguous_format
-    encoder = encoder.to(memory_format=fmt)
-    optimizers = [torch.optim.Adam(m.parameters(), lr=1e-4, weight_decay=5e-4) for m in (encoder, head)]
-    lb = loader_batch(b, SIZE)
-    names = ("original", "flipped", "rotated")
-    batch = torch_batch(
-        {
-            "views": np.stack([lb[n] for n in names]),
-            "angles": np.stack([lb[f"angles_{n}"] for n in names]),
-            "positive": lb["positive"],
-        },
-        "cuda",
-    )
-    batch = {k: v.contiguous(memory_format=fmt) if v.ndim == 4 else v for k, v in batch.items()}  # fmt: skip
-    autocast = (lambda: torch.autocast("cuda", dtype=torch.bfloat16)) if precision == "bf16" else contextlib.nullcontext
-
-    def run():
-        with autocast():
-            torch_step(encoder, head, optimizers, batch)  # .item() inside: synchronised
-
+    encoder = random_resnet(ARCH, seed=0)
+    models = (encoder, random_head(encoder.feature_dim, seed=1))
+    bf16 = precision == "bf16"
+    run = torch_train_step(ARCH, SIZE, b, channels_last=bf16, bf16=bf16, models=models, device="cuda")
     for _ in range(3):
         run()
     return run
@@ -246,8 +222,7 @@ def run_torch(steps):
         run = _torch_step(RECIPE_BATCH, precision)
         sec = timed(run, steps)
         peak = torch.cuda.max_memory_allocated()
-        out["train"].append({"precision": precision, "batch": RECIPE_BATCH, "step_s": sec,
-                             "originals_per_s": RECIPE_BATCH / sec, "peak_bytes": peak})  # fmt: skip
+        out["train"].append(train_row(precision, RECIPE_BATCH, sec, peak_bytes=peak))
         print(f"torch train {precision} B={RECIPE_BATCH}: {RECIPE_BATCH / sec:8.1f} originals/s, peak {peak}")
         del run
         torch.cuda.empty_cache()
@@ -262,7 +237,7 @@ def run_torch(steps):
                 torch.cuda.empty_cache()
                 fill = fill // 2 // 32 * 32
         if fill > RECIPE_BATCH:
-            out["train"].append({"precision": precision, "batch": fill, "step_s": sec, "originals_per_s": fill / sec})
+            out["train"].append(train_row(precision, fill, sec))
             print(f"torch train {precision} B={fill} (fills the card): {fill / sec:8.1f} originals/s", flush=True)
         torch.cuda.empty_cache()
         run = _torch_inference(INFER_BATCH, precision)

@@ -42,17 +42,13 @@ def compile_probe(args) -> dict:
     import jax
 
     import pcjax
-    from benchmarks.workloads import loader_batch
+    from benchmarks.workloads import jax_step_inputs
     from pcjax import model
-    from pcjax import train_step as ts
 
     entries_before = len(os.listdir(args.cache)) if os.path.isdir(args.cache) else 0
     start = time.perf_counter()
-    devices = jax.local_devices()
-    params, state = jax.jit(model.init, static_argnums=1)(jax.random.key(0), args.arch)
-    optimizer, step = ts.recipe_step(lr=1e-4, lr_feat=1e-4, decay_step=10**6, config=ts.StepConfig())
-    carry = ts.replicate((params, state, optimizer.init(params)), devices)
-    batch = ts.shard(ts.device_batch(loader_batch(args.batch, args.size), len(devices)), devices)
+    trees = jax.jit(model.init, static_argnums=1)(jax.random.key(0), args.arch)
+    step, carry, batch = jax_step_inputs(args.arch, args.size, args.batch, trees=trees)
     jax.block_until_ready((carry, batch))
     setup_s = time.perf_counter() - start
 

@@ -178,8 +178,10 @@ def compile_figure(arch, size, b, *, cold: bool) -> dict:
             result["warm"] = _probe("compile", "--cache", folder, *common)
     else:
         folder = pcjax.platform.settings()["compilation_cache"]
-        if folder == "off" or folder.startswith("user: "):
-            folder = folder[len("user: ") :] if folder.startswith("user: ") else tempfile.mkdtemp(prefix="pcjax_")
+        if folder.startswith("user: "):
+            folder = folder[len("user: ") :]
+        elif folder == "off":
+            folder = tempfile.mkdtemp(prefix="pcjax_")
         result["warm"] = _probe("compile", "--cache", folder, *common)
     print(f"\ncompile of the train step, {arch} {size}px B = {b} (fresh interpreter each):")
     for kind in ("cold", "warm"):

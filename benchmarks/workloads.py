@@ -29,6 +29,18 @@ def loader_batch(b: int, size: int, seed: int = 0) -> dict:
     return batch
 
 
+def recipe_batch(b: int, size: int, seed: int = 0) -> dict:
+    """The same batch as the step functions take it: "views" (3, b, S, S, 3) [original, flipped, rotated],
+    "angles" (3, b, 3) degrees, "positive" (b, S, S, 3)."""
+    lb = loader_batch(b, size, seed)
+    names = ("original", "flipped", "rotated")
+    return {
+        "views": np.stack([lb[n] for n in names]),
+        "angles": np.stack([lb[f"angles_{n}"] for n in names]),
+        "positive": lb["positive"],
+    }
+
+
 def torch_models(arch: str, seed: int = 0):
     """(encoder, head) torch modules with seeded random weights (tests/support/torch_models.py)."""
     import torch
@@ -50,10 +62,9 @@ def jax_trees(encoder, head):
 # ------------------------------------------------------------------------------------------------ train step
 
 
-def jax_train_step(arch: str, size: int, b: int, precision: str = "f32", trees=None):
-    """(run, compile_seconds): run() takes one pcjax training step on a fixed device batch."""
-    import time
-
+def jax_step_inputs(arch: str, size: int, b: int, precision: str = "f32", trees=None):
+    """(step, carry, batch) of pcjax's recipe step over the local devices, on device, nothing run yet; trees
+    (params, state) default to model.init's."""
     import jax
 
     from pcjax import model
@@ -62,8 +73,18 @@ def jax_train_step(arch: str, size: int, b: int, precision: str = "f32", trees=N
     devices = jax.local_devices()
     params, state = trees if trees is not None else model.init(jax.random.key(0), arch)
     optimizer, step = ts.recipe_step(lr=LR, lr_feat=LR, decay_step=10**6, config=ts.StepConfig(precision=precision))
-    carry = [ts.replicate((params, state, optimizer.init(params)), devices)]
-    batch = ts.shard(ts.device_batch(loader_batch(b, size), len(devices)), devices)
+    carry = ts.replicate((params, state, optimizer.init(params)), devices)
+    return step, carry, ts.shard(ts.device_batch(loader_batch(b, size), len(devices)), devices)
+
+
+def jax_train_step(arch: str, size: int, b: int, precision: str = "f32", trees=None):
+    """(run, compile_seconds): run() takes one pcjax training step on a fixed device batch."""
+    import time
+
+    import jax
+
+    step, carry, batch = jax_step_inputs(arch, size, b, precision, trees)
+    carry = [carry]
 
     def run():
         *out, metrics = step(*carry[0], batch)
@@ -75,8 +96,11 @@ def jax_train_step(arch: str, size: int, b: int, precision: str = "f32", trees=N
     return run, time.perf_counter() - start
 
 
-def torch_train_step(arch: str, size: int, b: int, *, channels_last: bool = False, bf16: bool = False, models=None):
-    """run() takes one step of the PyTorch recipe (eager; optionally channels_last and/or bf16 autocast)."""
+def torch_train_step(
+    arch: str, size: int, b: int, *, channels_last: bool = False, bf16: bool = False, models=None, device="cpu"
+):
+    """run() takes one step of the PyTorch recipe (eager; optionally channels_last and/or bf16 autocast) on
+    `device` ("cpu" or "cuda"; the models are moved there)."""
     import contextlib
 
     import torch
@@ -85,19 +109,11 @@ def torch_train_step(arch: str, size: int, b: int, *, channels_last: bool = Fals
 
     encoder, head = models if models is not None else torch_models(arch)
     memory_format = torch.channels_last if channels_last else torch.contiguous_format
-    encoder = encoder.to(memory_format=memory_format)
+    encoder, head = encoder.to(device, memory_format=memory_format), head.to(device)
     optimizers = [torch.optim.Adam(m.parameters(), lr=LR, weight_decay=5e-4) for m in (encoder, head)]
-    lb = loader_batch(b, size)
-    names = ("original", "flipped", "rotated")
-    batch = torch_batch(
-        {
-            "views": np.stack([lb[n] for n in names]),
-            "angles": np.stack([lb[f"angles_{n}"] for n in names]),
-            "positive": lb["positive"],
-        }
-    )
+    batch = torch_batch(recipe_batch(b, size), device)
     batch = {k: v.contiguous(memory_format=memory_format) if v.ndim == 4 else v for k, v in batch.items()}
-    autocast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if bf16 else contextlib.nullcontext
+    autocast = (lambda: torch.autocast(device, dtype=torch.bfloat16)) if bf16 else contextlib.nullcontext
 
     def run():
         with autocast():

@@ -57,8 +57,8 @@ def _contract_channels(x, matrix):
 
     The backward pass is written out as two more 2-D products, dx = dy @ matrixᵀ and dmatrix = xᵀ @ dy (one
     dot_general contracting the N·H·W rows of both): autodiff's own transposes of a 4-D dot_general made XLA's CPU
-    backend materialise a transposed copy of dy, fused into batch norm's backward, for every weight gradient
-    (about 30 % of a ResNet-50 training step's time in the profile of benchmarks/README.md)."""
+    backend materialise a transposed copy of dy, fused into batch norm's backward, for every weight gradient; written
+    out, the ResNet-50 224 px B = 2 train step went from 0.69x to 1.02x PyTorch eager (benchmarks/README.md)."""
     return _matmul_rows(x, matrix)
 
 
