@@ -10,6 +10,8 @@ import math
 import jax
 import jax.numpy as jnp
 
+from pcjax import onednn
+
 BN_EPS = 1e-5
 BN_MOMENTUM = 0.1
 
@@ -21,7 +23,7 @@ def conv2d_init(key, in_channels: int, out_channels: int, kernel_size: int):
     return {"weight": weight}, {}
 
 
-CONV_IMPLS = ("xla", "dot", "patches")
+CONV_IMPLS = ("xla", "onednn", "dot", "patches")
 # XLA's CPU convolution is pathologically slow when the output map is tiny (2x2 maps of a ResNet's last stages at
 # 32-64 px inputs: ~15x slower than 3x3 maps); there an explicit patches + matmul is several times faster.
 _PATCHES_MAX_OUTPUT_PIXELS = 4
@@ -32,18 +34,23 @@ def conv_output_hw(hw, kernel_hw, *, stride: int = 1, padding: int = 0):
     return tuple((n + 2 * padding - k) // stride + 1 for n, k in zip(hw, kernel_hw, strict=True))
 
 
-def conv_impl(kernel_hw, out_hw, backend: str | None = None) -> str:
-    """The algorithm conv2d uses for a kernel (kH, kW) and an output map (H', W') on `backend` (default: JAX's
-    default backend), chosen by what the backend is, never by a timing at run time:
+def conv_impl(kernel_hw, out_hw, backend: str | None = None, dtype=jnp.float32) -> str:
+    """The algorithm conv2d uses for a kernel (kH, kW), an output map (H', W') and an activation dtype on `backend`
+    (default: JAX's default backend), chosen by what the backend is and what is installed, never by a timing:
 
     - "xla": lax.conv_general_dilated, the plain path (every non-CPU backend: cuDNN and friends);
-    - "dot": 1x1 kernels on the CPU, a strided slice then one matrix product (N·H'·W', C_in) @ (C_in, C_out): XLA's
+    - "onednn": every float32 convolution on the CPU when pcjax.onednn's extension builds (oneDNN installed; the
+      PCJAX_ONEDNN setting): oneDNN's kernels, forward and both gradients, are faster than XLA's on every ResNet
+      convolution measured (benchmarks/README.md);
+    - without it, "dot": 1x1 kernels on the CPU, a strided slice then one matrix product (N·H'·W', C_in) @ (C_in, C_out): XLA's
       CPU dot kernels beat its convolution kernels on these (about half of ResNet-50's FLOPs);
     - "patches": larger kernels on the CPU when the output map has at most _PATCHES_MAX_OUTPUT_PIXELS pixels.
     """
     backend = backend or jax.default_backend()
     if backend != "cpu":
         return "xla"
+    if jnp.dtype(dtype) == jnp.float32 and onednn.enabled():
+        return "onednn"
     if tuple(kernel_hw) == (1, 1):
         return "dot"
     if math.prod(out_hw) <= _PATCHES_MAX_OUTPUT_PIXELS:
@@ -110,12 +117,17 @@ def _conv_patches(x, weight, stride: int, padding: int):
 def conv2d(x, weight, *, stride: int = 1, padding: int = 0, impl: str | None = None):
     """x: (N, H, W, C_in), weight: (kH, kW, C_in, C_out) -> (N, H', W', C_out); zero padding on each side as torch.
 
-    impl: "xla", "dot" (1x1 kernels only) or "patches"; None picks `conv_impl(...)` for the default backend. All give
-    the same values up to float rounding (tests/test_speed_paths.py)."""
+    impl: one of CONV_IMPLS ("dot": 1x1 kernels only; "onednn": float32 only); None picks `conv_impl(...)` for the
+    default backend. All give the same values up to float rounding (tests/test_speed_paths.py, tests/test_onednn.py)."""
     kh, kw, _, _ = weight.shape
     weight = weight.astype(x.dtype)
     if impl is None:
-        impl = conv_impl((kh, kw), conv_output_hw(x.shape[1:3], (kh, kw), stride=stride, padding=padding))
+        out_hw = conv_output_hw(x.shape[1:3], (kh, kw), stride=stride, padding=padding)
+        impl = "xla" if x.size == 0 else conv_impl((kh, kw), out_hw, dtype=x.dtype)
+    if impl == "onednn":
+        if x.dtype != jnp.float32:
+            raise ValueError(f"conv2d impl 'onednn' takes float32, not {x.dtype}")
+        return onednn.conv2d(x, weight, stride, padding)
     if impl == "dot":
         if (kh, kw) != (1, 1):
             raise ValueError(f"conv2d impl 'dot' takes 1x1 kernels, not {kh}x{kw}")

@@ -1,0 +1,220 @@
+"""Convolutions through oneDNN on the CPU: an optional extension that pcjax builds on first use.
+
+XLA's CPU convolution kernels take 1.4-2.3x the time of oneDNN's (the library PyTorch uses) on the backward passes of
+ResNet-50's convolutions (benchmarks/README.md). Where oneDNN is installed, pcjax compiles `onednn_conv.cc` (three
+XLA FFI handlers: forward, backward-data, backward-weights) with the system C++ compiler against jaxlib's FFI
+headers, once, into `$XDG_CACHE_HOME/pcjax/onednn/` (else ~/.cache/pcjax/onednn; a few seconds), and
+`pcjax.nn.conv2d` sends float32 convolutions on the CPU there.
+
+Settings, read once per process:
+- PCJAX_ONEDNN: "auto" (the default: use oneDNN when it builds and loads, else XLA's kernels, and `status()` says
+  why), "0"/"off" (never), "1"/"on" (required: the first convolution raises OneDNNUnavailable when it cannot build).
+- PCJAX_ONEDNN_ROOT: the prefix of a oneDNN installation outside the compiler's default paths (headers in
+  ROOT/include, library in ROOT/lib). Debian and Ubuntu: `apt-get install libdnnl-dev` needs none.
+- CXX: the compiler (default c++).
+
+The functions here are differentiable to any order (each of the three convolutions' VJPs is built from the other
+two) and batch under vmap one example at a time; forward-mode differentiation (jvp) is not defined.
+"""
+
+import ctypes
+import functools
+import hashlib
+import importlib.metadata
+import os
+import shlex
+import subprocess
+import tempfile
+from importlib import resources
+
+import jax
+import numpy as np
+
+ENV_MODE = "PCJAX_ONEDNN"
+ENV_ROOT = "PCJAX_ONEDNN_ROOT"
+SOURCE = "onednn_conv.cc"
+_HANDLERS = {
+    "forward": "PcjaxConvForward",
+    "backward_data": "PcjaxConvBackwardData",
+    "backward_weights": "PcjaxConvBackwardWeights",
+}
+_TARGET_PREFIX = "pcjax_onednn_conv_"
+_OFF, _ON = ("0", "off", "false", "no"), ("1", "on", "true", "yes", "required")
+
+
+class OneDNNUnavailable(RuntimeError):
+    """oneDNN was required (PCJAX_ONEDNN=1) but the extension could not be built or loaded."""
+
+
+def mode(environ=None) -> str:
+    """"auto", "off" or "on", from PCJAX_ONEDNN (unknown values are an error, not a silent default)."""
+    environ = os.environ if environ is None else environ
+    value = environ.get(ENV_MODE, "auto").strip().lower()
+    if value in ("", "auto"):
+        return "auto"
+    if value in _OFF:
+        return "off"
+    if value in _ON:
+        return "on"
+    raise ValueError(f"{ENV_MODE}={environ[ENV_MODE]!r}: expected auto, 0/off or 1/on")
+
+
+def cache_dir(environ=None) -> str:
+    environ = os.environ if environ is None else environ
+    base = environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "pcjax", "onednn")
+
+
+def compile_command(output: str, environ=None) -> list[str]:
+    """The compiler command line that builds the extension into `output`."""
+    environ = os.environ if environ is None else environ
+    source = resources.files("pcjax").joinpath(SOURCE)
+    command = [*shlex.split(environ.get("CXX", "c++")), "-O2", "-std=c++17", "-shared", "-fPIC", "-w"]
+    command += ["-I", jax.ffi.include_dir()]
+    root = environ.get(ENV_ROOT)
+    if root:
+        command += ["-I", os.path.join(root, "include"), "-L", os.path.join(root, "lib"), f"-Wl,-rpath,{root}/lib"]
+    return [*command, str(source), "-o", output, "-ldnnl"]
+
+
+def library_path(environ=None) -> str:
+    """Where the extension for this source, jaxlib and compiler command lives in the cache (built or not)."""
+    command = compile_command("OUT", environ)
+    digest = hashlib.sha256()
+    digest.update(resources.files("pcjax").joinpath(SOURCE).read_bytes())
+    digest.update(importlib.metadata.version("jaxlib").encode())
+    digest.update(" ".join(command).encode())
+    return os.path.join(cache_dir(environ), f"conv-{digest.hexdigest()[:16]}.so")
+
+
+def build(environ=None) -> str:
+    """Compile the extension unless the cache has it; returns its path. Raises OneDNNUnavailable with the compiler's
+    first error lines. The library appears atomically (temp file + rename), so concurrent builds are safe."""
+    path = library_path(environ)
+    if os.path.exists(path):
+        return path
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".conv-", suffix=".so", dir=os.path.dirname(path))
+    os.close(fd)
+    try:
+        command = compile_command(tmp, environ)
+        try:
+            done = subprocess.run(command, capture_output=True, text=True, timeout=600)
+        except (OSError, subprocess.TimeoutExpired) as e:
+            raise OneDNNUnavailable(f"cannot run the compiler {command[0]!r}: {e}") from e
+        if done.returncode:
+            errors = [line for line in done.stderr.splitlines() if "error" in line.lower()] or done.stderr.splitlines()
+            raise OneDNNUnavailable(f"building {SOURCE} failed ({shlex.join(command)}): {' | '.join(errors[:3])}")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+@functools.cache
+def _load() -> tuple[int, str]:
+    """Build, load and register the FFI targets, once per process. Returns (oneDNN version as
+    major·10000 + minor·100 + patch, library path)."""
+    path = build()
+    try:
+        library = ctypes.CDLL(path)
+    except OSError as e:
+        raise OneDNNUnavailable(f"cannot load {path}: {e}") from e
+    for name, symbol in _HANDLERS.items():
+        jax.ffi.register_ffi_target(_TARGET_PREFIX + name, jax.ffi.pycapsule(getattr(library, symbol)), platform="cpu")
+    return int(library.pcjax_onednn_version()), path
+
+
+@functools.cache
+def status() -> dict:
+    """{"mode", "enabled", "version" ("2.6.3"), "library" (path), "reason" (why not enabled, else None)}. Building
+    happens here, on the first call, unless the mode is off."""
+    chosen = mode()
+    if chosen == "off":
+        return {"mode": chosen, "enabled": False, "version": None, "library": None, "reason": f"{ENV_MODE}=off"}
+    try:
+        version, path = _load()
+    except OneDNNUnavailable as e:
+        if chosen == "on":
+            raise
+        return {"mode": chosen, "enabled": False, "version": None, "library": None, "reason": str(e)}
+    text = f"{version // 10000}.{version // 100 % 100}.{version % 100}"
+    return {"mode": chosen, "enabled": True, "version": text, "library": path, "reason": None}
+
+
+def enabled() -> bool:
+    return status()["enabled"]
+
+
+def _call(name: str, out_shape, a, b, stride: int, padding: int):
+    target = _TARGET_PREFIX + name
+    result = jax.ShapeDtypeStruct(out_shape, np.float32)
+    call = jax.ffi.ffi_call(target, result, vmap_method="sequential")
+    return call(a, b, stride=np.int64(stride), padding=np.int64(padding))
+
+
+def _out_hw(in_hw, kernel_hw, stride: int, padding: int):
+    return tuple((n + 2 * padding - k) // stride + 1 for n, k in zip(in_hw, kernel_hw, strict=True))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def conv2d(x, w, stride: int, padding: int):
+    """x (N, H, W, C_in) float32, w (kH, kW, C_in, C_out) float32 -> (N, H', W', C_out), as nn.conv2d."""
+    _load()
+    ho, wo = _out_hw(x.shape[1:3], w.shape[:2], stride, padding)
+    return _call("forward", (x.shape[0], ho, wo, w.shape[3]), x, w, stride, padding)
+
+
+def _conv2d_fwd(x, w, stride, padding):
+    return conv2d(x, w, stride, padding), (x, w)
+
+
+def _conv2d_bwd(stride, padding, residuals, dy):
+    x, w = residuals
+    return conv2d_backward_data(dy, w, x.shape[1:3], stride, padding), conv2d_backward_weights(
+        x, dy, w.shape[:2], stride, padding
+    )
+
+
+conv2d.defvjp(_conv2d_fwd, _conv2d_bwd)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def conv2d_backward_data(dy, w, in_hw, stride: int, padding: int):
+    """The input gradient of conv2d: dy (N, H', W', C_out), w (kH, kW, C_in, C_out) -> (N, *in_hw, C_in)."""
+    _load()
+    return _call("backward_data", (dy.shape[0], *in_hw, w.shape[2]), dy, w, stride, padding)
+
+
+def _backward_data_fwd(dy, w, in_hw, stride, padding):
+    return conv2d_backward_data(dy, w, in_hw, stride, padding), (dy, w)
+
+
+def _backward_data_bwd(in_hw, stride, padding, residuals, g):
+    # <backward_data(dy, w), g> = <dy, conv2d(g, w)>
+    dy, w = residuals
+    return conv2d(g, w, stride, padding), conv2d_backward_weights(g, dy, w.shape[:2], stride, padding)
+
+
+conv2d_backward_data.defvjp(_backward_data_fwd, _backward_data_bwd)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def conv2d_backward_weights(x, dy, kernel_hw, stride: int, padding: int):
+    """The kernel gradient of conv2d: x (N, H, W, C_in), dy (N, H', W', C_out) -> (*kernel_hw, C_in, C_out)."""
+    _load()
+    return _call("backward_weights", (*kernel_hw, x.shape[3], dy.shape[3]), x, dy, stride, padding)
+
+
+def _backward_weights_fwd(x, dy, kernel_hw, stride, padding):
+    return conv2d_backward_weights(x, dy, kernel_hw, stride, padding), (x, dy)
+
+
+def _backward_weights_bwd(kernel_hw, stride, padding, residuals, g):
+    # <backward_weights(x, dy), g> = <dy, conv2d(x, g)>
+    x, dy = residuals
+    return conv2d_backward_data(dy, g, x.shape[1:3], stride, padding), conv2d(x, g, stride, padding)
+
+
+conv2d_backward_weights.defvjp(_backward_weights_fwd, _backward_weights_bwd)

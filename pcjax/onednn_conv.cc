@@ -1,0 +1,222 @@
+// 2-D convolution forward, backward-data and backward-weights through oneDNN, as XLA FFI handlers for the CPU.
+//
+// Built by pcjax.onednn on first use (g++ -shared against jaxlib's FFI headers and -ldnnl); nothing else includes it.
+// Layouts as pcjax.nn: activations NHWC, kernels HWIO, float32; symmetric zero padding and one stride for both axes.
+// Activations stay NHWC (no reorder); the kernel is reordered to whatever layout oneDNN picks for the shape (and the
+// weight gradient back to HWIO). Primitives are built once per (kind, shapes, stride, padding) and kept.
+#include <array>
+#include <cstdint>
+#include <map>
+#include <memory>
+#include <mutex>
+#include <string>
+
+#include "oneapi/dnnl/dnnl.hpp"
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+using dnnl::memory;
+using Tag = dnnl::memory::format_tag;
+constexpr auto kF32 = dnnl::memory::data_type::f32;
+
+namespace {
+
+dnnl::engine& Engine() {
+  static dnnl::engine engine(dnnl::engine::kind::cpu, 0);
+  return engine;
+}
+
+// oneDNN's logical dimensions of one convolution: src/dst N,C,H,W; weights O,I,H,W.
+struct Geometry {
+  memory::dims src, weights, dst, strides, padding;
+};
+
+ffi::Unexpected<ffi::Error> Invalid(const char* message) {
+  return ffi::Unexpected<ffi::Error>(ffi::Error::InvalidArgument(std::string("pcjax onednn conv: ") + message));
+}
+
+// x (N, H, W, C_in), w (kH, kW, C_in, C_out), y (N, H', W', C_out) in pcjax's order; checks they fit together.
+ffi::ErrorOr<Geometry> MakeGeometry(ffi::Span<const int64_t> x, ffi::Span<const int64_t> w, ffi::Span<const int64_t> y,
+                                    int64_t stride, int64_t padding) {
+  if (x.size() != 4 || w.size() != 4 || y.size() != 4)
+    return Invalid("operands must be rank 4 (NHWC, HWIO, NHWC)");
+  if (stride < 1 || padding < 0) return Invalid("stride >= 1, padding >= 0");
+  for (int axis = 1; axis <= 2; ++axis) {
+    int64_t out = (x[axis] + 2 * padding - w[axis - 1]) / stride + 1;
+    if (x[axis] + 2 * padding < w[axis - 1] || out != y[axis])
+      return Invalid("output spatial size does not match input, kernel, stride and padding");
+  }
+  if (x[0] != y[0] || x[3] != w[2] || w[3] != y[3])
+    return Invalid("batch or channel sizes do not match");
+  return Geometry{{x[0], x[3], x[1], x[2]}, {w[3], w[2], w[0], w[1]}, {y[0], y[3], y[1], y[2]}, {stride, stride},
+                  {padding, padding}};
+}
+
+memory::desc Activations(const memory::dims& dims) { return memory::desc(dims, kF32, Tag::nhwc); }
+memory::desc AnyWeights(const Geometry& g) { return memory::desc(g.weights, kF32, Tag::any); }
+memory::desc HwioWeights(const Geometry& g) { return memory::desc(g.weights, kF32, Tag::hwio); }
+
+// The three primitive descriptors, in the oneDNN 2.x (operation descriptor) or 3.x (direct) API.
+dnnl::convolution_forward::primitive_desc ForwardPd(const Geometry& g) {
+  const auto prop = dnnl::prop_kind::forward_training;
+  const auto algo = dnnl::algorithm::convolution_direct;
+#if DNNL_VERSION_MAJOR >= 3
+  return {Engine(), prop, algo, Activations(g.src), AnyWeights(g), Activations(g.dst), g.strides, g.padding, g.padding};
+#else
+  dnnl::convolution_forward::desc d(prop, algo, Activations(g.src), AnyWeights(g), Activations(g.dst), g.strides,
+                                    g.padding, g.padding);
+  return {d, Engine()};
+#endif
+}
+
+dnnl::convolution_backward_data::primitive_desc BackwardDataPd(const Geometry& g) {
+  const auto algo = dnnl::algorithm::convolution_direct;
+#if DNNL_VERSION_MAJOR >= 3
+  return {Engine(),  algo,      Activations(g.src), AnyWeights(g), Activations(g.dst), g.strides, g.padding,
+          g.padding, ForwardPd(g)};
+#else
+  dnnl::convolution_backward_data::desc d(algo, Activations(g.src), AnyWeights(g), Activations(g.dst), g.strides,
+                                          g.padding, g.padding);
+  return {d, Engine(), ForwardPd(g)};
+#endif
+}
+
+dnnl::convolution_backward_weights::primitive_desc BackwardWeightsPd(const Geometry& g) {
+  const auto algo = dnnl::algorithm::convolution_direct;
+#if DNNL_VERSION_MAJOR >= 3
+  return {Engine(),  algo,      Activations(g.src), AnyWeights(g), Activations(g.dst), g.strides, g.padding,
+          g.padding, ForwardPd(g)};
+#else
+  dnnl::convolution_backward_weights::desc d(algo, Activations(g.src), AnyWeights(g), Activations(g.dst), g.strides,
+                                             g.padding, g.padding);
+  return {d, Engine(), ForwardPd(g)};
+#endif
+}
+
+// A built primitive, the kernel layout it wants, and the reorder between that layout and HWIO (empty when equal).
+struct Compiled {
+  dnnl::primitive conv;
+  memory::desc weights;
+  dnnl::reorder weights_reorder;
+  bool needs_reorder;
+};
+
+enum class Kind { kForward, kBackwardData, kBackwardWeights };
+
+template <typename Primitive, typename Pd>
+std::shared_ptr<Compiled> Build(const Pd& pd, const memory::desc& weights, const Geometry& g, bool to_hwio) {
+  auto c = std::make_shared<Compiled>();
+  c->conv = Primitive(pd);
+  c->weights = weights;
+  c->needs_reorder = weights != HwioWeights(g);
+  if (c->needs_reorder) {
+    memory::desc from = to_hwio ? weights : HwioWeights(g), to = to_hwio ? HwioWeights(g) : weights;
+    c->weights_reorder = dnnl::reorder(dnnl::reorder::primitive_desc(Engine(), from, Engine(), to));
+  }
+  return c;
+}
+
+std::shared_ptr<Compiled> Lookup(Kind kind, const Geometry& g) {
+  static std::mutex mutex;
+  static std::map<std::array<int64_t, 12>, std::shared_ptr<Compiled>> cache;
+  std::array<int64_t, 12> key{static_cast<int64_t>(kind), g.src[0], g.src[1], g.src[2], g.src[3], g.dst[1],
+                              g.dst[2],                   g.dst[3], g.weights[2], g.weights[3], g.strides[0],
+                              g.padding[0]};
+  std::lock_guard<std::mutex> lock(mutex);
+  auto found = cache.find(key);
+  if (found != cache.end()) return found->second;
+  std::shared_ptr<Compiled> c;
+  if (kind == Kind::kForward) {
+    auto pd = ForwardPd(g);
+    c = Build<dnnl::convolution_forward>(pd, pd.weights_desc(), g, false);
+  } else if (kind == Kind::kBackwardData) {
+    auto pd = BackwardDataPd(g);
+    c = Build<dnnl::convolution_backward_data>(pd, pd.weights_desc(), g, false);
+  } else {
+    auto pd = BackwardWeightsPd(g);
+    c = Build<dnnl::convolution_backward_weights>(pd, pd.diff_weights_desc(), g, true);
+  }
+  cache.emplace(key, c);
+  return c;
+}
+
+// Runs `body` on a fresh stream and turns oneDNN's exceptions into FFI errors.
+template <typename Body>
+ffi::Error Run(Body body) {
+  try {
+    dnnl::stream stream(Engine());
+    body(stream);
+    stream.wait();
+  } catch (const dnnl::error& e) {
+    return ffi::Error::Internal(std::string("pcjax onednn conv: oneDNN: ") + e.what());
+  }
+  return ffi::Error::Success();
+}
+
+// The kernel `w` (HWIO) in the layout `c` wants: `w` itself, or a reordered copy.
+memory KernelFor(const Compiled& c, const Geometry& g, float* w, dnnl::stream& stream) {
+  memory hwio(HwioWeights(g), Engine(), w);
+  if (!c.needs_reorder) return hwio;
+  memory wanted(c.weights, Engine());
+  c.weights_reorder.execute(stream, hwio, wanted);
+  return wanted;
+}
+
+ffi::Error Forward(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w, ffi::ResultBuffer<ffi::F32> y, int64_t stride,
+                   int64_t padding) {
+  auto g = MakeGeometry(x.dimensions(), w.dimensions(), y->dimensions(), stride, padding);
+  if (g.has_error()) return g.error();
+  return Run([&](dnnl::stream& stream) {
+    auto c = Lookup(Kind::kForward, *g);
+    memory kernel = KernelFor(*c, *g, w.typed_data(), stream);
+    memory src(Activations(g->src), Engine(), x.typed_data()), dst(Activations(g->dst), Engine(), y->typed_data());
+    c->conv.execute(stream, {{DNNL_ARG_SRC, src}, {DNNL_ARG_WEIGHTS, kernel}, {DNNL_ARG_DST, dst}});
+  });
+}
+
+ffi::Error BackwardData(ffi::Buffer<ffi::F32> dy, ffi::Buffer<ffi::F32> w, ffi::ResultBuffer<ffi::F32> dx,
+                        int64_t stride, int64_t padding) {
+  auto g = MakeGeometry(dx->dimensions(), w.dimensions(), dy.dimensions(), stride, padding);
+  if (g.has_error()) return g.error();
+  return Run([&](dnnl::stream& stream) {
+    auto c = Lookup(Kind::kBackwardData, *g);
+    memory kernel = KernelFor(*c, *g, w.typed_data(), stream);
+    memory diff_dst(Activations(g->dst), Engine(), dy.typed_data());
+    memory diff_src(Activations(g->src), Engine(), dx->typed_data());
+    c->conv.execute(stream, {{DNNL_ARG_DIFF_DST, diff_dst}, {DNNL_ARG_WEIGHTS, kernel}, {DNNL_ARG_DIFF_SRC, diff_src}});
+  });
+}
+
+ffi::Error BackwardWeights(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> dy, ffi::ResultBuffer<ffi::F32> dw,
+                           int64_t stride, int64_t padding) {
+  auto g = MakeGeometry(x.dimensions(), dw->dimensions(), dy.dimensions(), stride, padding);
+  if (g.has_error()) return g.error();
+  return Run([&](dnnl::stream& stream) {
+    auto c = Lookup(Kind::kBackwardWeights, *g);
+    memory hwio(HwioWeights(*g), Engine(), dw->typed_data());
+    memory diff_weights = c->needs_reorder ? memory(c->weights, Engine()) : hwio;
+    memory src(Activations(g->src), Engine(), x.typed_data()), diff_dst(Activations(g->dst), Engine(), dy.typed_data());
+    c->conv.execute(stream, {{DNNL_ARG_SRC, src}, {DNNL_ARG_DIFF_DST, diff_dst}, {DNNL_ARG_DIFF_WEIGHTS, diff_weights}});
+    if (c->needs_reorder) c->weights_reorder.execute(stream, diff_weights, hwio);
+  });
+}
+
+}  // namespace
+
+#define PCJAX_CONV_BINDING              \
+  ffi::Ffi::Bind()                      \
+      .Arg<ffi::Buffer<ffi::F32>>()     \
+      .Arg<ffi::Buffer<ffi::F32>>()     \
+      .Ret<ffi::Buffer<ffi::F32>>()     \
+      .Attr<int64_t>("stride")          \
+      .Attr<int64_t>("padding")
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(PcjaxConvForward, Forward, PCJAX_CONV_BINDING);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(PcjaxConvBackwardData, BackwardData, PCJAX_CONV_BINDING);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(PcjaxConvBackwardWeights, BackwardWeights, PCJAX_CONV_BINDING);
+
+// The oneDNN version this library was built against, as major * 10000 + minor * 100 + patch.
+extern "C" int pcjax_onednn_version() {
+  const dnnl_version_t* v = dnnl_version();
+  return v->major * 10000 + v->minor * 100 + v->patch;
+}
