@@ -47,6 +47,7 @@ def machine() -> dict:
         "torch_threads": torch.get_num_threads(),
         "jax_devices": [str(d) for d in jax.local_devices()],
         "pcjax_settings": {k: v for k, v in settings.items() if k != "cpu"},
+        "onednn": pcjax.onednn.status(),
         "load_average_at_start": os.getloadavg(),
     }
 
@@ -222,13 +223,21 @@ def other_benchmarks(quick: bool) -> dict:
     return out
 
 
+def onednn_line(status: dict) -> str:
+    """ "convolutions through oneDNN 2.6.3" or why not (pcjax.onednn.status())."""
+    if status["enabled"]:
+        return f"convolutions through oneDNN {status['version']}"
+    return f"oneDNN not used ({status['reason']})"
+
+
 def markdown(report: dict) -> str:
     m = report["machine"]
     cpu = m["cpu"]
     lines = [
         f"Measured {m['date']} on {cpu['model']}, {cpu['cores']} cores ({', '.join(cpu['flags'])}); "
         f"jax {m['jax']}, torch {m['torch']} ({m['torch_threads']} threads); XLA_FLAGS as pcjax left it: "
-        f"`{m['pcjax_settings'].get('XLA_FLAGS')}`; load average at start {m['load_average_at_start'][0]:.2f}.",
+        f"`{m['pcjax_settings'].get('XLA_FLAGS')}`; {onednn_line(m['onednn'])}; load average at start "
+        f"{m['load_average_at_start'][0]:.2f}.",
         "",
         "| figure | pcjax | PyTorch | pcjax / PyTorch (median, min-max) |",
         "| --- | --- | --- | --- |",
@@ -285,7 +294,7 @@ def main(argv=None) -> int:
     m = report["machine"]
     print(f"{m['date']}  {m['cpu']['model']}, {m['cpu']['cores']} cores, flags {' '.join(m['cpu']['flags'])}")
     print(f"jax {m['jax']} ({', '.join(m['jax_devices'])}), torch {m['torch']} ({m['torch_threads']} threads); "
-          f"pcjax settings {m['pcjax_settings']}")  # fmt: skip
+          f"pcjax settings {m['pcjax_settings']}; {onednn_line(m['onednn'])}")  # fmt: skip
     started = time.perf_counter()
     figs = report["figures"]
     if args.quick:

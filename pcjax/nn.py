@@ -42,9 +42,10 @@ def conv_impl(kernel_hw, out_hw, backend: str | None = None, dtype=jnp.float32) 
     - "onednn": every float32 convolution on the CPU when pcjax.onednn's extension builds (oneDNN installed; the
       PCJAX_ONEDNN setting): oneDNN's kernels, forward and both gradients, are faster than XLA's on every ResNet
       convolution measured (benchmarks/README.md);
-    - without it, "dot": 1x1 kernels on the CPU, a strided slice then one matrix product (N·H'·W', C_in) @ (C_in, C_out): XLA's
-      CPU dot kernels beat its convolution kernels on these (about half of ResNet-50's FLOPs);
-    - "patches": larger kernels on the CPU when the output map has at most _PATCHES_MAX_OUTPUT_PIXELS pixels.
+    - without oneDNN, "dot": 1x1 kernels on the CPU, a strided slice then one matrix product
+      (N·H'·W', C_in) @ (C_in, C_out): XLA's CPU dot kernels beat its convolution kernels on these (about half of
+      ResNet-50's FLOPs);
+    - and "patches": larger kernels on the CPU when the output map has at most _PATCHES_MAX_OUTPUT_PIXELS pixels.
     """
     backend = backend or jax.default_backend()
     if backend != "cpu":

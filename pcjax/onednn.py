@@ -47,7 +47,7 @@ class OneDNNUnavailable(RuntimeError):
 
 
 def mode(environ=None) -> str:
-    """"auto", "off" or "on", from PCJAX_ONEDNN (unknown values are an error, not a silent default)."""
+    """ "auto", "off" or "on", from PCJAX_ONEDNN (unknown values are an error, not a silent default)."""
     environ = os.environ if environ is None else environ
     value = environ.get(ENV_MODE, "auto").strip().lower()
     if value in ("", "auto"):

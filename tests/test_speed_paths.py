@@ -1,11 +1,12 @@
 """The CPU fast paths compute what the plain paths compute, and pcjax's process settings touch only what is unset.
 
-Every fast path of pcjax.nn.conv2d ("dot": 1x1 kernels as slice + matmul, "patches": shifted slices + matmul) is
-compared with lax.conv_general_dilated ("xla"), forward and both gradients, on random shapes and values; the
-ResNet forward and its parameter gradients with the paths conv_impl picks on this backend are compared with the
-all-"xla" model. Tolerances (float32): one layer, forward 1e-5 of the output's largest magnitude (plus 1e-5 relative),
-gradients 2e-5 of their largest magnitude (sums of up to kH·kW·C_in products reordered, nothing else differs); whole
-networks against the same network in float64, that or ACCURACY_FACTOR times the plain float32 network's error.
+Every fast path of pcjax.nn.conv2d ("onednn": oneDNN's kernels through XLA FFI, where the extension builds; "dot":
+1x1 kernels as slice + matmul; "patches": shifted slices + matmul) is compared with lax.conv_general_dilated
+("xla"), forward and both gradients, on random shapes and values; the ResNet forward and its parameter gradients
+with the paths conv_impl picks on this backend (with oneDNN and without) are compared with the all-"xla" model.
+Tolerances (float32): one layer, forward 1e-5 of the output's largest magnitude (plus 1e-5 relative), gradients
+2e-5 of their largest magnitude (sums of up to kH·kW·C_in products reordered, nothing else differs); whole networks
+against the same network in float64, that or ACCURACY_FACTOR times the plain float32 network's error.
 """
 
 import json
@@ -20,11 +21,17 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pcjax import model, nn, platform, resnet
+from pcjax import model, nn, onednn, platform, resnet
 from tests.support.examples import examples
 
+needs_onednn = pytest.mark.skipif(not onednn.enabled(), reason=f"oneDNN extension: {onednn.status()['reason']}")
+
 FWD_TOL, GRAD_TOL = 1e-5, 2e-5
-ACCURACY_FACTOR = 2.0
+# oneDNN's float32 kernels sum in their own blocked order: over a ResNet-50's outputs and gradients (64 px, below)
+# their error against float64 measured median 1.6e-6, 90th percentile 1.1e-5, worst 2.0e-5 of each output's largest
+# magnitude, against 1.0e-6 / 7.9e-6 / 1.1e-5 for XLA's own kernels: rounding, up to about twice XLA's. A wrong
+# padding, stride or layout gives errors of order 1 (the per-layer tests above).
+ACCURACY_FACTOR = {"xla-kernels": 2.0, "onednn": 3.0}
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -80,6 +87,13 @@ def test_patches_path_equals_the_plain_convolution(case):
     _check_impl("patches", case)
 
 
+@needs_onednn
+@settings(max_examples=examples(40), deadline=None)
+@given(conv_cases(kernels=(1, 2, 3, 5, 7)))
+def test_onednn_path_equals_the_plain_convolution(case):
+    _check_impl("onednn", case)
+
+
 @pytest.mark.parametrize("dtype", [jnp.bfloat16])
 def test_fast_paths_keep_the_activation_dtype(dtype):
     x = jnp.ones((1, 6, 6, 4), dtype)
@@ -87,7 +101,17 @@ def test_fast_paths_keep_the_activation_dtype(dtype):
         assert nn.conv2d(x, jnp.ones((k, k, 4, 2)), padding=k // 2, impl=impl).dtype == dtype
 
 
-def test_conv_impl_is_chosen_by_the_backend():
+def test_conv_impl_is_chosen_by_the_backend(monkeypatch):
+    monkeypatch.setattr(onednn, "enabled", lambda: True)
+    for k, hw in (((1, 1), (56, 56)), ((3, 3), (56, 56)), ((3, 3), (2, 2)), ((7, 7), (112, 112))):
+        assert nn.conv_impl(k, hw, "cpu") == "onednn"
+        assert nn.conv_impl(k, hw, "cpu", jnp.bfloat16) != "onednn"
+    assert nn.conv_impl((1, 1), (56, 56), "cpu", jnp.bfloat16) == "dot"
+    for backend in ("gpu", "cuda", "rocm", "tpu"):
+        assert nn.conv_impl((3, 3), (56, 56), backend) == "xla"
+    with pytest.raises(ValueError, match="float32"):
+        nn.conv2d(jnp.ones((1, 4, 4, 2), jnp.bfloat16), jnp.ones((3, 3, 2, 2)), impl="onednn")
+    monkeypatch.setattr(onednn, "enabled", lambda: False)
     assert nn.conv_impl((1, 1), (56, 56), "cpu") == "dot"
     assert nn.conv_impl((3, 3), (56, 56), "cpu") == "xla"
     assert nn.conv_impl((3, 3), (2, 2), "cpu") == "patches"
@@ -153,19 +177,24 @@ def _smooth_avg_pool(x):
     return window / 9.0
 
 
+@pytest.mark.parametrize("paths", ["xla-kernels", pytest.param("onednn", marks=needs_onednn)])
 @pytest.mark.parametrize(("arch", "size"), [("resnet18", 40), pytest.param("resnet50", 64, marks=pytest.mark.slow)])
-def test_resnet_with_the_fast_paths_is_as_accurate_as_the_plain_resnet(arch, size, monkeypatch):
+def test_resnet_with_the_fast_paths_is_as_accurate_as_the_plain_resnet(arch, size, paths, monkeypatch):
     """Train-mode forward (features, batch-norm statistics) and the gradient of every parameter in float32, with the
     fast paths and with the all-"xla" model, against the plain model in float64: each output within FWD_TOL /
     GRAD_TOL of its largest magnitude, or within ACCURACY_FACTOR times the plain float32 model's error if that is
     more. ReLU and the max pool are swapped for softplus and an average pool here: with them, dozens of
     pre-activations lie within float32 rounding of a kink (|x| < 1e-6 in float64) or of a max-pool tie, and any
     two float32 computations, torch's included, may take different branches there, which moves whole channels'
-    gradients by up to ~0.5 % for reasons that have nothing to do with the convolutions under test."""
+    gradients by up to ~0.5 % for reasons that have nothing to do with the convolutions under test.
+
+    paths: "xla-kernels" (oneDNN off: the dot and patches paths) or "onednn" (every convolution through oneDNN)."""
+    monkeypatch.setattr(onednn, "enabled", lambda: paths == "onednn")
     monkeypatch.setattr(nn, "relu", jax.nn.softplus)
     monkeypatch.setattr(nn, "max_pool_3x3_s2", _smooth_avg_pool)
     run_fn = _resnet_runner(arch, size)
-    assert {nn.conv_impl((1, 1), (8, 8)), nn.conv_impl((3, 3), (1, 1))} == {"dot", "patches"}, "a CPU test"
+    want_impls = {"onednn"} if paths == "onednn" else {"dot", "patches"}
+    assert {nn.conv_impl((1, 1), (8, 8)), nn.conv_impl((3, 3), (1, 1))} == want_impls, "a CPU test"
     fast = run_fn(jnp.float32)
     monkeypatch.setattr(nn, "conv_impl", lambda *args, **kwargs: "xla")
     plain = run_fn(jnp.float32)
@@ -176,7 +205,7 @@ def test_resnet_with_the_fast_paths_is_as_accurate_as_the_plain_resnet(arch, siz
         scale = max(float(np.abs(want).max()), 1e-30)
         plain_err = float(np.abs(plain[name] - want).max())
         relative = FWD_TOL if name == "features" or name.startswith("state") else GRAD_TOL
-        tol = max(ACCURACY_FACTOR * plain_err, relative * scale)
+        tol = max(ACCURACY_FACTOR[paths] * plain_err, relative * scale)
         err = float(np.abs(fast[name] - want).max())
         ratios[name] = err / tol
         assert err <= tol, f"{name}: the fast paths are off by {err:.3g}, the plain float32 model by {plain_err:.3g}"

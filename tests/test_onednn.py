@@ -1,0 +1,109 @@
+"""pcjax.onednn: how the extension is chosen, built and reported, and the parts of its convolutions that
+tests/test_speed_paths.py (values and first gradients against lax.conv_general_dilated) does not cover: higher-order
+gradients, vmap, and the shape checks inside the handlers. Tolerances as there (float32, sums reordered)."""
+
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from pcjax import nn, onednn
+from tests.test_speed_paths import ROOT, assert_close, needs_onednn
+
+
+def test_mode_reads_the_setting_and_refuses_unknown_values():
+    assert onednn.mode({}) == "auto"
+    assert [onednn.mode({"PCJAX_ONEDNN": v}) for v in ("auto", "0", "off", "1", "ON")] == ["auto", "off", "off"] + [
+        "on"
+    ] * 2
+    with pytest.raises(ValueError, match="PCJAX_ONEDNN='sometimes'"):
+        onednn.mode({"PCJAX_ONEDNN": "sometimes"})
+
+
+def test_cache_path_follows_xdg_and_the_compiler_command(tmp_path):
+    env = {"XDG_CACHE_HOME": str(tmp_path)}
+    path = onednn.library_path(env)
+    assert path.startswith(os.path.join(str(tmp_path), "pcjax", "onednn", "conv-")) and path.endswith(".so")
+    assert onednn.library_path({**env, "CXX": "clang++"}) != path
+    assert onednn.library_path({**env, "PCJAX_ONEDNN_ROOT": "/opt/dnnl"}) != path
+    command = onednn.compile_command("out.so", {"PCJAX_ONEDNN_ROOT": "/opt/dnnl"})
+    assert command[-3:] == ["-o", "out.so", "-ldnnl"] and "/opt/dnnl/include" in command
+
+
+def test_a_failed_build_names_the_command_and_leaves_no_file(tmp_path):
+    env = {"XDG_CACHE_HOME": str(tmp_path), "CXX": "false"}
+    with pytest.raises(onednn.OneDNNUnavailable, match="building onednn_conv.cc failed"):
+        onednn.build(env)
+    env["CXX"] = str(tmp_path / "no-such-compiler")
+    with pytest.raises(onednn.OneDNNUnavailable, match="cannot run the compiler"):
+        onednn.build(env)
+    assert os.listdir(tmp_path / "pcjax" / "onednn") == []
+
+
+def _in_fresh_interpreter(code: str, tmp_path, **env):
+    environ = {**os.environ, "XDG_CACHE_HOME": str(tmp_path), "PYTHONPATH": ROOT, **env}
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, env=environ)
+
+
+CHOICE = "from pcjax import nn, onednn; print(nn.conv_impl((3, 3), (56, 56), 'cpu'), onednn.status()['reason'])"
+
+
+def test_without_a_compiler_auto_falls_back_and_on_refuses(tmp_path):
+    auto = _in_fresh_interpreter(CHOICE, tmp_path, CXX="false", PCJAX_ONEDNN="auto")
+    assert auto.returncode == 0, auto.stderr
+    assert auto.stdout.startswith("xla building onednn_conv.cc failed")
+    off = _in_fresh_interpreter(CHOICE, tmp_path, PCJAX_ONEDNN="0")
+    assert off.returncode == 0 and off.stdout.strip() == "xla PCJAX_ONEDNN=off", off.stderr
+    required = _in_fresh_interpreter(CHOICE, tmp_path, CXX="false", PCJAX_ONEDNN="1")
+    assert required.returncode != 0 and "OneDNNUnavailable: building onednn_conv.cc failed" in required.stderr
+
+
+@needs_onednn
+def test_a_fresh_build_is_used_and_reported(tmp_path):
+    """A new cache folder: the extension is compiled there, loaded, and status() says so."""
+    done = _in_fresh_interpreter(CHOICE + "; print(onednn.status()['library'])", tmp_path, PCJAX_ONEDNN="1")
+    assert done.returncode == 0, done.stderr
+    choice, library = done.stdout.splitlines()
+    assert choice == "onednn None" and library.startswith(str(tmp_path)) and os.path.exists(library)
+    assert onednn.status()["version"].count(".") == 2
+
+
+def _random(rng, *shape):
+    return jnp.asarray(rng.normal(size=shape).astype(np.float32))
+
+
+@needs_onednn
+@pytest.mark.parametrize(("stride", "padding"), [(1, 1), (2, 0), (2, 3)])
+def test_second_order_gradients_equal_the_plain_convolution(stride, padding):
+    """d/d(x, w) of |d/dx f|² with f = Σ sin(conv(x, w)): every custom VJP of the three oneDNN calls is used."""
+    rng = np.random.default_rng(17 + stride + padding)
+    x, w = _random(rng, 2, 9, 11, 5), _random(rng, 3, 3, 5, 7)
+
+    def curvature(impl):
+        f = lambda x, w: jnp.sum(jnp.sin(nn.conv2d(x, w, stride=stride, padding=padding, impl=impl)))
+        g = lambda x, w: jnp.sum(jax.grad(f, argnums=(0, 1))(x, w)[0] ** 2) + jnp.sum(jax.grad(f, 1)(x, w) ** 2)
+        return jax.jit(jax.grad(g, argnums=(0, 1)))(x, w)
+
+    for got, want in zip(curvature("onednn"), curvature("xla"), strict=True):
+        assert_close(got, want, 1e-4)
+
+
+@needs_onednn
+def test_vmap_over_an_extra_batch_axis_equals_the_plain_convolution():
+    rng = np.random.default_rng(3)
+    x, w = _random(rng, 3, 2, 8, 8, 4), _random(rng, 3, 3, 4, 6)
+    conv = lambda impl: jax.vmap(lambda x: nn.conv2d(x, w, stride=2, padding=1, impl=impl))(x)
+    assert_close(conv("onednn"), conv("xla"), 1e-5)
+
+
+@needs_onednn
+def test_the_handlers_refuse_shapes_that_do_not_fit_together():
+    x, w = jnp.ones((1, 8, 8, 4)), jnp.ones((3, 3, 4, 6))
+    with pytest.raises(Exception, match="output spatial size does not match"):
+        onednn._call("forward", (1, 7, 8, 6), x, w, 1, 1)
+    with pytest.raises(Exception, match="batch or channel sizes do not match"):
+        onednn._call("forward", (1, 8, 8, 5), x, w, 1, 1)
