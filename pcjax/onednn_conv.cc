@@ -140,9 +140,15 @@ std::shared_ptr<Compiled> Lookup(Kind kind, const Geometry& g) {
   return c;
 }
 
-// Runs `body` on a fresh stream and turns oneDNN's exceptions into FFI errors.
+// Runs `body` on a fresh stream and turns oneDNN's exceptions into FFI errors. One call at a time per process:
+// XLA runs independent operations concurrently (the two gradients of one convolution; one thread per device with
+// several CPU devices), but each oneDNN call already spreads over every core through OpenMP, and two at once are
+// unsafe: in the build of oneDNN measured (Debian's 2.6, OpenMP) concurrent calls deadlocked in the weight
+// gradient's thread barrier and corrupted each other's results (tests/test_onednn.py).
 template <typename Body>
 ffi::Error Run(Body body) {
+  static std::mutex one_at_a_time;
+  std::lock_guard<std::mutex> lock(one_at_a_time);
   try {
     dnnl::stream stream(Engine());
     body(stream);

@@ -107,3 +107,36 @@ def test_the_handlers_refuse_shapes_that_do_not_fit_together():
         onednn._call("forward", (1, 7, 8, 6), x, w, 1, 1)
     with pytest.raises(Exception, match="batch or channel sizes do not match"):
         onednn._call("forward", (1, 8, 8, 5), x, w, 1, 1)
+
+
+CONCURRENT = """
+import jax, jax.numpy as jnp, numpy as np
+from pcjax import nn
+rng = np.random.default_rng(0)
+xs = [jnp.asarray(rng.normal(size=(2, 4, 16, 16, 8)).astype(np.float32)) for _ in range(4)]
+w = jnp.asarray(rng.normal(size=(3, 3, 8, 8)).astype(np.float32))
+def step(impl):
+    def loss(w, *xs):
+        return sum(jnp.sum(nn.conv2d(x, w, stride=1 + i % 2, padding=1, impl=impl) ** 2) for i, x in enumerate(xs))
+    return jax.pmap(jax.grad(loss, argnums=(0, 1, 2, 3, 4)))
+want, fast = step("xla")(w[None].repeat(2, 0), *xs), step("onednn")
+for _ in range(50):
+    got = fast(w[None].repeat(2, 0), *xs)
+    for a, b in zip(got, want):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(b))))
+print("ok")
+"""
+
+
+@needs_onednn
+def test_convolutions_running_at_once_on_two_devices_stay_correct(tmp_path):
+    """Two CPU devices (one XLA thread each) and independent convolutions per device, 50 times: before the
+    handlers ran one oneDNN call at a time this gave wrong gradients at the first step or deadlocked."""
+    env = {**os.environ, "PYTHONPATH": ROOT, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    try:
+        done = subprocess.run(
+            [sys.executable, "-c", CONCURRENT], capture_output=True, text=True, cwd=ROOT, env=env, timeout=240
+        )
+    except subprocess.TimeoutExpired:
+        pytest.fail("concurrent oneDNN convolutions hung (deadlock)")
+    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr[-2000:]
