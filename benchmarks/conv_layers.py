@@ -5,8 +5,8 @@ pcjax's paths against PyTorch (channels_last, the faster torch layout on the CPU
 
 Rows are the distinct convolutions of ResNet-50 at 224 px (torchvision v1.5 layout: the stride sits on the 3x3);
 per row the median milliseconds of the forward pass and of the backward pass (both gradients, d/dx and d/dweight)
-for every pcjax path that applies ("xla": lax.conv_general_dilated; "dot": 1x1 as slice + matmul; "patches":
-shifted slices + matmul) and for torch. The path pcjax picks on this backend is marked with *.
+for every pcjax path that applies ("xla": lax.conv_general_dilated; "onednn": pcjax.onednn, where it builds; "dot":
+1x1 as slice + matmul; "patches": shifted slices + matmul) and for torch. The path pcjax picks on this backend is marked with *.
 """
 
 import argparse
@@ -18,6 +18,7 @@ import numpy as np
 
 # (input side, C_in, C_out, kernel, stride): the convolutions that carry ResNet-50's FLOPs at 224 px
 LAYERS = (
+    (224, 3, 64, 7, 2),
     (56, 64, 64, 3, 1),
     (28, 128, 128, 3, 1),
     (14, 256, 256, 3, 1),
@@ -86,11 +87,13 @@ def main(argv=None) -> int:
     import torch
 
     import pcjax
-    from pcjax import nn
+    from pcjax import nn, onednn
 
     torch.set_num_threads(len(os.sched_getaffinity(0)))
     flags = pcjax.platform.settings()["XLA_FLAGS"]
-    print(f"XLA_FLAGS: {flags}; batch {args.batch}; torch channels_last, {torch.get_num_threads()} threads")
+    status = onednn.status()
+    dnnl = f"oneDNN {status['version']}" if status["enabled"] else f"no oneDNN ({status['reason']})"
+    print(f"XLA_FLAGS: {flags}; {dnnl}; batch {args.batch}; torch channels_last, {torch.get_num_threads()} threads")
     print(f"{'layer':>26} | {'path':>8} {'fwd ms':>7} {'bwd ms':>7} | {'torch fwd':>9} {'bwd':>5} | time / torch")
     rng = np.random.default_rng(0)
     for side, cin, cout, k, stride in LAYERS:
@@ -102,7 +105,8 @@ def main(argv=None) -> int:
         chosen = nn.conv_impl((k, k), out)
         t_fwd, t_bwd = torch_timings(x, w, cotangent, stride, padding, args.reps)
         name = f"{side}x{side}x{cin}->{cout} {k}x{k}/{stride}"
-        for impl in ("xla", "dot", "patches") if k == 1 else ("xla", "patches"):
+        impls = ("xla", "onednn") if status["enabled"] else ("xla",)
+        for impl in (*impls, "dot", "patches") if k == 1 else (*impls, "patches"):
             fwd, bwd = jax_timings(x, w, cotangent, stride, padding, impl, args.reps)
             mark = "*" if impl == chosen else " "
             print(

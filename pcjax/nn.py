@@ -207,11 +207,61 @@ def relu(x):
     return jax.nn.relu(x)
 
 
-def max_pool_3x3_s2(x):
-    """torch MaxPool2d(3, stride=2, padding=1) on NHWC: padding never wins the max."""
+def max_pool_3x3_s2(x, *, impl: str | None = None):
+    """torch MaxPool2d(3, stride=2, padding=1) on NHWC: padding never wins the max; the gradient goes to the first
+    maximum of each window in row-major order, as torch's (and XLA's select-and-scatter).
+
+    impl: "xla" (reduce_window and its autodiff: a select-and-scatter, which XLA's CPU backend expands into a
+    scatter over iotas of the whole padded input, about 8 % of a ResNet-50 train step) or "masks" (the same
+    gradient as nine masked, interior-padded copies of the output gradient, summed in one fusion); None: "masks"
+    on the CPU, "xla" elsewhere (tests/test_nn.py checks they agree, ties included)."""
+    if impl is None:
+        impl = "masks" if jax.default_backend() == "cpu" else "xla"
+    if impl == "masks":
+        return _max_pool_by_masks(x)
+    if impl != "xla":
+        raise ValueError(f"unknown max-pool impl {impl!r}; expected 'xla' or 'masks'")
+    return _max_pool_window(x)
+
+
+_POOL_PADDING = ((0, 0), (1, 1), (1, 1), (0, 0))
+
+
+def _max_pool_window(x):
     # A Python-scalar init lets lax recognise the max monoid (reduce_window_max), which is differentiable;
     # an array init makes a generic reduce_window that reverse-mode autodiff rejects.
-    return jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (1, 3, 3, 1), (1, 2, 2, 1), ((0, 0), (1, 1), (1, 1), (0, 0)))
+    return jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (1, 3, 3, 1), (1, 2, 2, 1), _POOL_PADDING)
+
+
+@jax.custom_vjp
+def _max_pool_by_masks(x):
+    return _max_pool_window(x)
+
+
+def _max_pool_by_masks_fwd(x):
+    y = _max_pool_window(x)
+    return y, (x, y)
+
+
+def _max_pool_by_masks_bwd(residuals, dy):
+    """dx: each output gradient added at the first input of its 3x3 window (row-major) that equals the output."""
+    x, y = residuals
+    padded = jnp.pad(x, _POOL_PADDING, constant_values=-jnp.inf)
+    (_, hp, wp, _), (_, ho, wo, _) = padded.shape, y.shape
+    span_h, span_w = 2 * (ho - 1) + 1, 2 * (wo - 1) + 1
+    taken = jnp.zeros(y.shape, bool)
+    dx = jnp.zeros(padded.shape, dy.dtype)
+    zero = jnp.zeros((), dy.dtype)
+    for i in range(3):
+        for j in range(3):
+            hit = (padded[:, i : i + span_h : 2, j : j + span_w : 2, :] == y) & ~taken
+            taken = taken | hit
+            spread = ((0, 0, 0), (i, hp - i - span_h, 1), (j, wp - j - span_w, 1), (0, 0, 0))
+            dx = dx + jax.lax.pad(jnp.where(hit, dy, zero), zero, spread)
+    return (dx[:, 1:-1, 1:-1, :],)
+
+
+_max_pool_by_masks.defvjp(_max_pool_by_masks_fwd, _max_pool_by_masks_bwd)
 
 
 def global_avg_pool(x):

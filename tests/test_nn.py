@@ -5,8 +5,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pcjax import nn
+from tests.support.examples import examples
 
 RTOL = 1e-5  # float32 primitives, relative to the output scale
 ATOL = 1e-5
@@ -35,6 +38,36 @@ def test_max_pool_matches_torch_including_negative_inputs():
     x = np.random.default_rng(1).normal(loc=-3.0, size=(2, 9, 10, 4)).astype(np.float32)
     want = torch.nn.functional.max_pool2d(_nchw(x), 3, stride=2, padding=1)
     np.testing.assert_array_equal(np.asarray(nn.max_pool_3x3_s2(jnp.asarray(x))), _nhwc(want))
+
+
+@settings(max_examples=examples(30), deadline=None)
+@given(
+    n=st.integers(1, 3),
+    h=st.integers(1, 12),
+    w=st.integers(1, 12),
+    c=st.integers(1, 5),
+    levels=st.sampled_from([3, 1000]),
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_max_pool_gradient_matches_torch_ties_included(n, h, w, c, levels, seed):
+    """Both max-pool paths against torch's MaxPool2d backward. With 3 value levels most windows hold several equal
+    maxima: the gradient must go to the first of them in row-major order, as torch's. Tolerance: 1e-6 of the largest
+    gradient (where windows overlap, two or four output gradients are summed in another order)."""
+    rng = np.random.default_rng(seed)
+    x = (rng.integers(0, levels, size=(n, h, w, c)) / levels - 0.5).astype(np.float32)
+    xt = _nchw(x).requires_grad_()
+    yt = torch.nn.functional.max_pool2d(xt, 3, stride=2, padding=1)
+    dy = rng.normal(size=_nhwc(yt).shape).astype(np.float32)
+    (want,) = torch.autograd.grad(yt, xt, _nchw(dy))
+    for impl in ("xla", "masks"):
+        y, vjp = jax.vjp(lambda a, impl=impl: nn.max_pool_3x3_s2(a, impl=impl), jnp.asarray(x))
+        np.testing.assert_array_equal(np.asarray(y), _nhwc(yt))
+        np.testing.assert_allclose(np.asarray(vjp(jnp.asarray(dy))[0]), _nhwc(want), rtol=0, atol=1e-6 * np.abs(dy).max() * 4)
+
+
+def test_max_pool_refuses_an_unknown_impl():
+    with pytest.raises(ValueError, match="unknown max-pool impl"):
+        nn.max_pool_3x3_s2(jnp.ones((1, 4, 4, 1)), impl="sort")
 
 
 def test_linear_matches_torch():
