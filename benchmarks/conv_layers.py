@@ -6,7 +6,8 @@ pcjax's paths against PyTorch (channels_last, the faster torch layout on the CPU
 Rows are the distinct convolutions of ResNet-50 at 224 px (torchvision v1.5 layout: the stride sits on the 3x3);
 per row the median milliseconds of the forward pass and of the backward pass (both gradients, d/dx and d/dweight)
 for every pcjax path that applies ("xla": lax.conv_general_dilated; "onednn": pcjax.onednn, where it builds; "dot":
-1x1 as slice + matmul; "patches": shifted slices + matmul) and for torch. The path pcjax picks on this backend is marked with *.
+1x1 as slice + matmul; "patches": shifted slices + matmul) and for torch. The path pcjax picks on this backend is
+marked with *.
 """
 
 import argparse

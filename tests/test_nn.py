@@ -62,7 +62,8 @@ def test_max_pool_gradient_matches_torch_ties_included(n, h, w, c, levels, seed)
     for impl in ("xla", "masks"):
         y, vjp = jax.vjp(lambda a, impl=impl: nn.max_pool_3x3_s2(a, impl=impl), jnp.asarray(x))
         np.testing.assert_array_equal(np.asarray(y), _nhwc(yt))
-        np.testing.assert_allclose(np.asarray(vjp(jnp.asarray(dy))[0]), _nhwc(want), rtol=0, atol=1e-6 * np.abs(dy).max() * 4)
+        got = np.asarray(vjp(jnp.asarray(dy))[0])
+        np.testing.assert_allclose(got, _nhwc(want), rtol=0, atol=1e-6 * np.abs(dy).max() * 4)
 
 
 def test_max_pool_refuses_an_unknown_impl():
