@@ -44,6 +44,7 @@ _MODULES = (
     "runlog",
     "training",
     "platform",
+    "onednn",
 )
 
 __all__ = [*_FUNCTIONS, *_MODULES]

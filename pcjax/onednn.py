@@ -93,8 +93,11 @@ def build(environ=None) -> str:
     path = library_path(environ)
     if os.path.exists(path):
         return path
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".conv-", suffix=".so", dir=os.path.dirname(path))
+    try:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".conv-", suffix=".so", dir=os.path.dirname(path))
+    except OSError as e:
+        raise OneDNNUnavailable(f"cannot write the extension to {os.path.dirname(path)}: {e}") from e
     os.close(fd)
     try:
         command = compile_command(tmp, environ)

@@ -50,6 +50,12 @@ def test_markdown_table_has_a_row_per_torch_variant_with_pcjax_over_torch():
     assert "oneDNN not used (PCJAX_ONEDNN=off)" in suite.markdown(report)
 
 
+def test_machine_report_has_what_the_table_reads():
+    m = suite.machine()
+    assert {"date", "cpu", "jax", "torch", "pcjax_settings", "onednn", "load_average_at_start"} <= set(m)
+    assert suite.onednn_line(m["onednn"]).startswith(("convolutions through oneDNN", "oneDNN not used"))
+
+
 @pytest.mark.slow
 def test_workloads_run_one_step_of_each_framework_at_a_tiny_size():
     from benchmarks import workloads

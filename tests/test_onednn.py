@@ -42,6 +42,9 @@ def test_a_failed_build_names_the_command_and_leaves_no_file(tmp_path):
     with pytest.raises(onednn.OneDNNUnavailable, match="cannot run the compiler"):
         onednn.build(env)
     assert os.listdir(tmp_path / "pcjax" / "onednn") == []
+    (tmp_path / "file").write_text("a file where the cache folder should go")
+    with pytest.raises(onednn.OneDNNUnavailable, match="cannot write the extension"):
+        onednn.build({"XDG_CACHE_HOME": str(tmp_path / "file")})
 
 
 def _in_fresh_interpreter(code: str, tmp_path, **env):
