@@ -145,10 +145,15 @@ std::shared_ptr<Compiled> Lookup(Kind kind, const Geometry& g) {
 // several CPU devices), but each oneDNN call already spreads over every core through OpenMP, and two at once are
 // unsafe: in the build of oneDNN measured (Debian's 2.6, OpenMP) concurrent calls deadlocked in the weight
 // gradient's thread barrier and corrupted each other's results (tests/test_onednn.py).
+// (The lock lives outside the template: a static inside it would be one lock per handler.)
+std::mutex& OneAtATime() {
+  static std::mutex mutex;
+  return mutex;
+}
+
 template <typename Body>
 ffi::Error Run(Body body) {
-  static std::mutex one_at_a_time;
-  std::lock_guard<std::mutex> lock(one_at_a_time);
+  std::lock_guard<std::mutex> lock(OneAtATime());
   try {
     dnnl::stream stream(Engine());
     body(stream);

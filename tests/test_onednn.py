@@ -116,25 +116,28 @@ CONCURRENT = """
 import jax, jax.numpy as jnp, numpy as np
 from pcjax import nn
 rng = np.random.default_rng(0)
-xs = [jnp.asarray(rng.normal(size=(2, 4, 16, 16, 8)).astype(np.float32)) for _ in range(4)]
-w = jnp.asarray(rng.normal(size=(3, 3, 8, 8)).astype(np.float32))
+x = jnp.asarray(rng.normal(size=(2, 4, 16, 16, 8)).astype(np.float32))
+w = jnp.asarray(rng.normal(size=(2, 3, 3, 8, 8)).astype(np.float32))
 def step(impl):
-    def loss(w, *xs):
-        return sum(jnp.sum(nn.conv2d(x, w, stride=1 + i % 2, padding=1, impl=impl) ** 2) for i, x in enumerate(xs))
-    return jax.pmap(jax.grad(loss, argnums=(0, 1, 2, 3, 4)))
-want, fast = step("xla")(w[None].repeat(2, 0), *xs), step("onednn")
+    conv = lambda x, w, stride: nn.conv2d(x, w, stride=stride, padding=1, impl=impl)
+    def one_device(x, w):  # a forward and both gradients of another convolution: three independent calls
+        y, vjp = jax.vjp(lambda x, w: conv(x, w, 2), x, w)
+        return (conv(x, w, 1), *vjp(y))
+    return jax.pmap(one_device)
+want, fast = step("xla")(x, w), step("onednn")
 for _ in range(50):
-    got = fast(w[None].repeat(2, 0), *xs)
-    for a, b in zip(got, want):
+    for a, b in zip(fast(x, w), want):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(b))))
 print("ok")
 """
 
 
 @needs_onednn
-def test_convolutions_running_at_once_on_two_devices_stay_correct(tmp_path):
-    """Two CPU devices (one XLA thread each) and independent convolutions per device, 50 times: before the
-    handlers ran one oneDNN call at a time this gave wrong gradients at the first step or deadlocked."""
+def test_convolutions_running_at_once_stay_correct(tmp_path):
+    """Two CPU devices (one XLA thread each), and per device a forward and both gradients of another convolution,
+    which XLA may run at the same time, 50 times. Before the handlers ran one oneDNN call at a time this gave
+    wrong gradients at the first step or deadlocked; with one lock per handler (a forward and a backward at once) it
+    crashed the process now and then."""
     env = {**os.environ, "PYTHONPATH": ROOT, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
     try:
         done = subprocess.run(
