@@ -93,11 +93,15 @@ dnnl::convolution_backward_weights::primitive_desc BackwardWeightsPd(const Geome
 #endif
 }
 
-// A built primitive, the kernel layout it wants, and the reorder between that layout and HWIO (empty when equal).
+// A built primitive, the kernel layout it wants, the reorder between that layout and HWIO, and a buffer for the
+// kernel (or its gradient) in that layout (the last two empty when the layout is HWIO). The buffer is allocated
+// once and reused by every call: calls run one at a time (Run), and allocating it per call made the process's
+// memory drift upwards over long inference runs (tests/test_mcap.py).
 struct Compiled {
   dnnl::primitive conv;
   memory::desc weights;
   dnnl::reorder weights_reorder;
+  memory kernel;
   bool needs_reorder;
 };
 
@@ -112,6 +116,7 @@ std::shared_ptr<Compiled> Build(const Pd& pd, const memory::desc& weights, const
   if (c->needs_reorder) {
     memory::desc from = to_hwio ? weights : HwioWeights(g), to = to_hwio ? HwioWeights(g) : weights;
     c->weights_reorder = dnnl::reorder(dnnl::reorder::primitive_desc(Engine(), from, Engine(), to));
+    c->kernel = memory(weights, Engine());
   }
   return c;
 }
@@ -164,13 +169,12 @@ ffi::Error Run(Body body) {
   return ffi::Error::Success();
 }
 
-// The kernel `w` (HWIO) in the layout `c` wants: `w` itself, or a reordered copy.
-memory KernelFor(const Compiled& c, const Geometry& g, float* w, dnnl::stream& stream) {
+// The kernel `w` (HWIO) in the layout `c` wants: `w` itself, or a reordered copy in c.kernel.
+memory KernelFor(Compiled& c, const Geometry& g, float* w, dnnl::stream& stream) {
   memory hwio(HwioWeights(g), Engine(), w);
   if (!c.needs_reorder) return hwio;
-  memory wanted(c.weights, Engine());
-  c.weights_reorder.execute(stream, hwio, wanted);
-  return wanted;
+  c.weights_reorder.execute(stream, hwio, c.kernel);
+  return c.kernel;
 }
 
 ffi::Error Forward(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w, ffi::ResultBuffer<ffi::F32> y, int64_t stride,
@@ -205,7 +209,7 @@ ffi::Error BackwardWeights(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> dy, ff
   return Run([&](dnnl::stream& stream) {
     auto c = Lookup(Kind::kBackwardWeights, *g);
     memory hwio(HwioWeights(*g), Engine(), dw->typed_data());
-    memory diff_weights = c->needs_reorder ? memory(c->weights, Engine()) : hwio;
+    memory diff_weights = c->needs_reorder ? c->kernel : hwio;
     memory src(Activations(g->src), Engine(), x.typed_data()), diff_dst(Activations(g->dst), Engine(), dy.typed_data());
     c->conv.execute(stream, {{DNNL_ARG_SRC, src}, {DNNL_ARG_DIFF_DST, diff_dst}, {DNNL_ARG_DIFF_WEIGHTS, diff_weights}});
     if (c->needs_reorder) c->weights_reorder.execute(stream, diff_weights, hwio);
