@@ -23,7 +23,9 @@ lint: $(VENV)/.dev
 	$(VENV)/bin/ruff format --check .
 
 # derandomized Hypothesis: the same examples on every clone, every run
+# the oneDNN extension is built (or found unavailable) once, before the test workers start
 test: lint
+	$(PY) -c "from pcjax import onednn; print('oneDNN:', onednn.status()['version'] or onednn.status()['reason'])"
 	HYPOTHESIS_PROFILE=ci $(PYTEST)
 
 # the edit-test loop: no lint, no tests marked slow

@@ -157,15 +157,13 @@ def _call(name: str, out_shape, a, b, stride: int, padding: int):
     return call(a, b, stride=np.int64(stride), padding=np.int64(padding))
 
 
-def _out_hw(in_hw, kernel_hw, stride: int, padding: int):
-    return tuple((n + 2 * padding - k) // stride + 1 for n, k in zip(in_hw, kernel_hw, strict=True))
-
-
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
 def conv2d(x, w, stride: int, padding: int):
     """x (N, H, W, C_in) float32, w (kH, kW, C_in, C_out) float32 -> (N, H', W', C_out), as nn.conv2d."""
+    from pcjax.nn import conv_output_hw  # here: pcjax.nn imports this module
+
     _load()
-    ho, wo = _out_hw(x.shape[1:3], w.shape[:2], stride, padding)
+    ho, wo = conv_output_hw(x.shape[1:3], w.shape[:2], stride=stride, padding=padding)
     return _call("forward", (x.shape[0], ho, wo, w.shape[3]), x, w, stride, padding)
 
 

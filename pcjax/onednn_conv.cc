@@ -56,7 +56,7 @@ memory::desc Activations(const memory::dims& dims) { return memory::desc(dims, k
 memory::desc AnyWeights(const Geometry& g) { return memory::desc(g.weights, kF32, Tag::any); }
 memory::desc HwioWeights(const Geometry& g) { return memory::desc(g.weights, kF32, Tag::hwio); }
 
-// The three primitive descriptors, in the oneDNN 2.x (operation descriptor) or 3.x (direct) API.
+// The primitive descriptors, in the oneDNN 2.x (operation descriptor) or 3.x (direct) API.
 dnnl::convolution_forward::primitive_desc ForwardPd(const Geometry& g) {
   const auto prop = dnnl::prop_kind::forward_training;
   const auto algo = dnnl::algorithm::convolution_direct;
@@ -69,26 +69,16 @@ dnnl::convolution_forward::primitive_desc ForwardPd(const Geometry& g) {
 #endif
 }
 
-dnnl::convolution_backward_data::primitive_desc BackwardDataPd(const Geometry& g) {
+// Backward-data and backward-weights take the same arguments: Primitive is convolution_backward_data or _weights.
+template <typename Primitive>
+typename Primitive::primitive_desc BackwardPd(const Geometry& g) {
   const auto algo = dnnl::algorithm::convolution_direct;
 #if DNNL_VERSION_MAJOR >= 3
   return {Engine(),  algo,      Activations(g.src), AnyWeights(g), Activations(g.dst), g.strides, g.padding,
           g.padding, ForwardPd(g)};
 #else
-  dnnl::convolution_backward_data::desc d(algo, Activations(g.src), AnyWeights(g), Activations(g.dst), g.strides,
-                                          g.padding, g.padding);
-  return {d, Engine(), ForwardPd(g)};
-#endif
-}
-
-dnnl::convolution_backward_weights::primitive_desc BackwardWeightsPd(const Geometry& g) {
-  const auto algo = dnnl::algorithm::convolution_direct;
-#if DNNL_VERSION_MAJOR >= 3
-  return {Engine(),  algo,      Activations(g.src), AnyWeights(g), Activations(g.dst), g.strides, g.padding,
-          g.padding, ForwardPd(g)};
-#else
-  dnnl::convolution_backward_weights::desc d(algo, Activations(g.src), AnyWeights(g), Activations(g.dst), g.strides,
-                                             g.padding, g.padding);
+  typename Primitive::desc d(algo, Activations(g.src), AnyWeights(g), Activations(g.dst), g.strides, g.padding,
+                             g.padding);
   return {d, Engine(), ForwardPd(g)};
 #endif
 }
@@ -135,10 +125,10 @@ std::shared_ptr<Compiled> Lookup(Kind kind, const Geometry& g) {
     auto pd = ForwardPd(g);
     c = Build<dnnl::convolution_forward>(pd, pd.weights_desc(), g, false);
   } else if (kind == Kind::kBackwardData) {
-    auto pd = BackwardDataPd(g);
+    auto pd = BackwardPd<dnnl::convolution_backward_data>(g);
     c = Build<dnnl::convolution_backward_data>(pd, pd.weights_desc(), g, false);
   } else {
-    auto pd = BackwardWeightsPd(g);
+    auto pd = BackwardPd<dnnl::convolution_backward_weights>(g);
     c = Build<dnnl::convolution_backward_weights>(pd, pd.diff_weights_desc(), g, true);
   }
   cache.emplace(key, c);
