@@ -41,6 +41,10 @@ ffi::ErrorOr<Geometry> MakeGeometry(ffi::Span<const int64_t> x, ffi::Span<const 
   if (x.size() != 4 || w.size() != 4 || y.size() != 4)
     return Invalid("operands must be rank 4 (NHWC, HWIO, NHWC)");
   if (stride < 1 || padding < 0) return Invalid("stride >= 1, padding >= 0");
+  // oneDNN's strided 1x1 weight gradient writes past its workspace when C_in is below its channel block (oneDNN
+  // issue #6035; measured on 2.6.3 with AVX-512: C_in 1-15, 2+ threads): pcjax.onednn.conv2d slices those first.
+  if (w[0] == 1 && w[1] == 1 && stride > 1)
+    return Invalid("1x1 kernels with stride > 1 are not run (oneDNN issue #6035): pass the strided pixels, stride 1");
   for (int axis = 1; axis <= 2; ++axis) {
     int64_t out = (x[axis] + 2 * padding - w[axis - 1]) / stride + 1;
     if (x[axis] + 2 * padding < w[axis - 1] || out != y[axis])

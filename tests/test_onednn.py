@@ -80,11 +80,12 @@ def _random(rng, *shape):
 
 
 @needs_onednn
-@pytest.mark.parametrize(("stride", "padding"), [(1, 1), (2, 0), (2, 3)])
-def test_second_order_gradients_equal_the_plain_convolution(stride, padding):
-    """d/d(x, w) of |d/dx f|² with f = Σ sin(conv(x, w)): every custom VJP of the three oneDNN calls is used."""
-    rng = np.random.default_rng(17 + stride + padding)
-    x, w = _random(rng, 2, 9, 11, 5), _random(rng, 3, 3, 5, 7)
+@pytest.mark.parametrize(("kernel", "stride", "padding"), [(3, 1, 1), (3, 2, 0), (3, 2, 3), (1, 2, 0), (1, 2, 1)])
+def test_second_order_gradients_equal_the_plain_convolution(kernel, stride, padding):
+    """d/d(x, w) of |d/dx f|² with f = Σ sin(conv(x, w)): every custom VJP of the three oneDNN calls is used (1x1
+    with stride 2: the strided pixels are picked before oneDNN, whose handlers refuse that geometry)."""
+    rng = np.random.default_rng(17 + kernel + stride + padding)
+    x, w = _random(rng, 2, 10, 11, 5), _random(rng, kernel, kernel, 5, 7)
 
     def curvature(impl):
         f = lambda x, w: jnp.sum(jnp.sin(nn.conv2d(x, w, stride=stride, padding=padding, impl=impl)))
@@ -110,6 +111,22 @@ def test_the_handlers_refuse_shapes_that_do_not_fit_together():
         onednn._call("forward", (1, 7, 8, 6), x, w, 1, 1)
     with pytest.raises(Exception, match="batch or channel sizes do not match"):
         onednn._call("forward", (1, 8, 8, 5), x, w, 1, 1)
+
+
+@needs_onednn
+@pytest.mark.parametrize("kind", ["forward", "backward_data", "backward_weights"])
+def test_the_handlers_refuse_strided_1x1_kernels(kind):
+    """oneDNN's strided 1x1 weight gradient writes past its workspace for C_in below its channel block (oneDNN issue
+    #6035: heap corruption, seen here as a worker crash in 1 of 3 runs of the per-layer test). pcjax.onednn.conv2d
+    never sends that geometry; a direct call gets an error, not a corrupted heap."""
+    x, w, dy = jnp.ones((1, 10, 10, 5)), jnp.ones((1, 1, 5, 4)), jnp.ones((1, 5, 5, 4))
+    operands, out_shape = {
+        "forward": ((x, w), dy.shape),
+        "backward_data": ((dy, w), x.shape),
+        "backward_weights": ((x, dy), w.shape),
+    }[kind]
+    with pytest.raises(Exception, match="1x1 kernels with stride > 1 are not run"):
+        onednn._call(kind, out_shape, *operands, 2, 0)
 
 
 CONCURRENT = """
