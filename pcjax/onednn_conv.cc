@@ -4,7 +4,15 @@
 // Layouts as pcjax.nn: activations NHWC, kernels HWIO, float32; symmetric zero padding and one stride for both axes.
 // Activations stay NHWC (no reorder); the kernel is reordered to whatever layout oneDNN picks for the shape (and the
 // weight gradient back to HWIO). Primitives are built once per (kind, shapes, stride, padding) and kept.
+//
+// Every primitive takes its scratchpad from us (scratchpad_mode::user, one buffer for the process): with oneDNN's
+// own ("library") scratchpads, the implementations that use its global scratchpad (x64:gemm:jit, picked for
+// small channel counts) keep it in thread-local storage of the thread that built the primitive, and XLA runs a
+// handler on whichever of its threads is free, so a primitive built on one thread and run on another wrote
+// through another thread's (smaller or missing) scratchpad: heap corruption or a segfault (tests/test_onednn.py).
+#include <algorithm>
 #include <array>
+#include <cstddef>
 #include <cstdint>
 #include <map>
 #include <memory>
@@ -60,16 +68,24 @@ memory::desc Activations(const memory::dims& dims) { return memory::desc(dims, k
 memory::desc AnyWeights(const Geometry& g) { return memory::desc(g.weights, kF32, Tag::any); }
 memory::desc HwioWeights(const Geometry& g) { return memory::desc(g.weights, kF32, Tag::hwio); }
 
+// Every primitive here takes a user scratchpad (see the top of the file).
+dnnl::primitive_attr UserScratchpad() {
+  dnnl::primitive_attr attr;
+  attr.set_scratchpad_mode(dnnl::scratchpad_mode::user);
+  return attr;
+}
+
 // The primitive descriptors, in the oneDNN 2.x (operation descriptor) or 3.x (direct) API.
 dnnl::convolution_forward::primitive_desc ForwardPd(const Geometry& g) {
   const auto prop = dnnl::prop_kind::forward_training;
   const auto algo = dnnl::algorithm::convolution_direct;
 #if DNNL_VERSION_MAJOR >= 3
-  return {Engine(), prop, algo, Activations(g.src), AnyWeights(g), Activations(g.dst), g.strides, g.padding, g.padding};
+  return {Engine(),  prop,      algo,     Activations(g.src), AnyWeights(g), Activations(g.dst), g.strides,
+          g.padding, g.padding, UserScratchpad()};
 #else
   dnnl::convolution_forward::desc d(prop, algo, Activations(g.src), AnyWeights(g), Activations(g.dst), g.strides,
                                     g.padding, g.padding);
-  return {d, Engine()};
+  return {d, UserScratchpad(), Engine()};
 #endif
 }
 
@@ -78,22 +94,23 @@ template <typename Primitive>
 typename Primitive::primitive_desc BackwardPd(const Geometry& g) {
   const auto algo = dnnl::algorithm::convolution_direct;
 #if DNNL_VERSION_MAJOR >= 3
-  return {Engine(),  algo,      Activations(g.src), AnyWeights(g), Activations(g.dst), g.strides, g.padding,
-          g.padding, ForwardPd(g)};
+  return {Engine(),  algo,         Activations(g.src), AnyWeights(g),   Activations(g.dst), g.strides, g.padding,
+          g.padding, ForwardPd(g), UserScratchpad()};
 #else
   typename Primitive::desc d(algo, Activations(g.src), AnyWeights(g), Activations(g.dst), g.strides, g.padding,
                              g.padding);
-  return {d, Engine(), ForwardPd(g)};
+  return {d, UserScratchpad(), Engine(), ForwardPd(g)};
 #endif
 }
 
 // A built primitive, the kernel layout it wants, the reorder between that layout and HWIO, and a buffer for the
-// kernel (or its gradient) in that layout (the last two empty when the layout is HWIO). The buffer is allocated
-// once and reused by every call: calls run one at a time (Run), and allocating it per call made the process's
-// memory drift upwards over long inference runs (tests/test_mcap.py).
+// kernel (or its gradient) in that layout (the last two empty when the layout is HWIO), and the scratchpads the
+// convolution and the reorder need. The buffer is allocated once and reused by every call: calls run one at a time
+// (Run), and allocating it per call made the process's memory drift upwards over long inference runs
+// (tests/test_mcap.py).
 struct Compiled {
   dnnl::primitive conv;
-  memory::desc weights;
+  memory::desc weights, conv_scratchpad, reorder_scratchpad;
   dnnl::reorder weights_reorder;
   memory kernel;
   bool needs_reorder;
@@ -106,10 +123,13 @@ std::shared_ptr<Compiled> Build(const Pd& pd, const memory::desc& weights, const
   auto c = std::make_shared<Compiled>();
   c->conv = Primitive(pd);
   c->weights = weights;
+  c->conv_scratchpad = pd.scratchpad_desc();
   c->needs_reorder = weights != HwioWeights(g);
   if (c->needs_reorder) {
     memory::desc from = to_hwio ? weights : HwioWeights(g), to = to_hwio ? HwioWeights(g) : weights;
-    c->weights_reorder = dnnl::reorder(dnnl::reorder::primitive_desc(Engine(), from, Engine(), to));
+    dnnl::reorder::primitive_desc reorder_pd(Engine(), from, Engine(), to, UserScratchpad());
+    c->weights_reorder = dnnl::reorder(reorder_pd);
+    c->reorder_scratchpad = reorder_pd.scratchpad_desc();
     c->kernel = memory(weights, Engine());
   }
   return c;
@@ -150,6 +170,22 @@ std::mutex& OneAtATime() {
   return mutex;
 }
 
+// The process's one scratchpad buffer (64-byte aligned), grown to what `c`'s convolution and reorder need; it
+// stays at the largest size asked for. Only called inside Run, once per call before anything runs: calls run one
+// at a time, and the reorder and the convolution of one call run in order on one stream.
+void* ScratchpadFor(const Compiled& c) {
+  static std::unique_ptr<std::byte[]> buffer;
+  static size_t capacity = 0;
+  constexpr size_t kAlign = 64;
+  size_t needed = std::max(c.conv_scratchpad.get_size(), c.reorder_scratchpad.get_size()) + kAlign;
+  if (needed > capacity) {
+    buffer.reset(new std::byte[needed]);
+    capacity = needed;
+  }
+  auto address = reinterpret_cast<std::uintptr_t>(buffer.get());
+  return reinterpret_cast<void*>((address + kAlign - 1) / kAlign * kAlign);
+}
+
 template <typename Body>
 ffi::Error Run(Body body) {
   std::lock_guard<std::mutex> lock(OneAtATime());
@@ -163,11 +199,17 @@ ffi::Error Run(Body body) {
   return ffi::Error::Success();
 }
 
+// Reorders `from` into `to` with c's weight reorder.
+void ReorderWeights(Compiled& c, const memory& from, const memory& to, void* scratchpad, dnnl::stream& stream) {
+  memory scratch(c.reorder_scratchpad, Engine(), scratchpad);
+  c.weights_reorder.execute(stream, {{DNNL_ARG_FROM, from}, {DNNL_ARG_TO, to}, {DNNL_ARG_SCRATCHPAD, scratch}});
+}
+
 // The kernel `w` (HWIO) in the layout `c` wants: `w` itself, or a reordered copy in c.kernel.
-memory KernelFor(Compiled& c, const Geometry& g, float* w, dnnl::stream& stream) {
+memory KernelFor(Compiled& c, const Geometry& g, float* w, void* scratchpad, dnnl::stream& stream) {
   memory hwio(HwioWeights(g), Engine(), w);
   if (!c.needs_reorder) return hwio;
-  c.weights_reorder.execute(stream, hwio, c.kernel);
+  ReorderWeights(c, hwio, c.kernel, scratchpad, stream);
   return c.kernel;
 }
 
@@ -177,9 +219,14 @@ ffi::Error Forward(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w, ffi::Result
   if (g.has_error()) return g.error();
   return Run([&](dnnl::stream& stream) {
     auto c = Lookup(Kind::kForward, *g);
-    memory kernel = KernelFor(*c, *g, w.typed_data(), stream);
+    void* scratchpad = ScratchpadFor(*c);
+    memory kernel = KernelFor(*c, *g, w.typed_data(), scratchpad, stream);
     memory src(Activations(g->src), Engine(), x.typed_data()), dst(Activations(g->dst), Engine(), y->typed_data());
-    c->conv.execute(stream, {{DNNL_ARG_SRC, src}, {DNNL_ARG_WEIGHTS, kernel}, {DNNL_ARG_DST, dst}});
+    memory scratch(c->conv_scratchpad, Engine(), scratchpad);
+    c->conv.execute(stream, {{DNNL_ARG_SRC, src},
+                             {DNNL_ARG_WEIGHTS, kernel},
+                             {DNNL_ARG_DST, dst},
+                             {DNNL_ARG_SCRATCHPAD, scratch}});
   });
 }
 
@@ -189,10 +236,15 @@ ffi::Error BackwardData(ffi::Buffer<ffi::F32> dy, ffi::Buffer<ffi::F32> w, ffi::
   if (g.has_error()) return g.error();
   return Run([&](dnnl::stream& stream) {
     auto c = Lookup(Kind::kBackwardData, *g);
-    memory kernel = KernelFor(*c, *g, w.typed_data(), stream);
+    void* scratchpad = ScratchpadFor(*c);
+    memory kernel = KernelFor(*c, *g, w.typed_data(), scratchpad, stream);
     memory diff_dst(Activations(g->dst), Engine(), dy.typed_data());
     memory diff_src(Activations(g->src), Engine(), dx->typed_data());
-    c->conv.execute(stream, {{DNNL_ARG_DIFF_DST, diff_dst}, {DNNL_ARG_WEIGHTS, kernel}, {DNNL_ARG_DIFF_SRC, diff_src}});
+    memory scratch(c->conv_scratchpad, Engine(), scratchpad);
+    c->conv.execute(stream, {{DNNL_ARG_DIFF_DST, diff_dst},
+                             {DNNL_ARG_WEIGHTS, kernel},
+                             {DNNL_ARG_DIFF_SRC, diff_src},
+                             {DNNL_ARG_SCRATCHPAD, scratch}});
   });
 }
 
@@ -202,11 +254,16 @@ ffi::Error BackwardWeights(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> dy, ff
   if (g.has_error()) return g.error();
   return Run([&](dnnl::stream& stream) {
     auto c = Lookup(Kind::kBackwardWeights, *g);
+    void* scratchpad = ScratchpadFor(*c);
     memory hwio(HwioWeights(*g), Engine(), dw->typed_data());
     memory diff_weights = c->needs_reorder ? c->kernel : hwio;
     memory src(Activations(g->src), Engine(), x.typed_data()), diff_dst(Activations(g->dst), Engine(), dy.typed_data());
-    c->conv.execute(stream, {{DNNL_ARG_SRC, src}, {DNNL_ARG_DIFF_DST, diff_dst}, {DNNL_ARG_DIFF_WEIGHTS, diff_weights}});
-    if (c->needs_reorder) c->weights_reorder.execute(stream, diff_weights, hwio);
+    memory scratch(c->conv_scratchpad, Engine(), scratchpad);
+    c->conv.execute(stream, {{DNNL_ARG_SRC, src},
+                             {DNNL_ARG_DIFF_DST, diff_dst},
+                             {DNNL_ARG_DIFF_WEIGHTS, diff_weights},
+                             {DNNL_ARG_SCRATCHPAD, scratch}});
+    if (c->needs_reorder) ReorderWeights(*c, diff_weights, hwio, scratchpad, stream);
   });
 }
 

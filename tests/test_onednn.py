@@ -153,13 +153,49 @@ print("ok")
 def test_convolutions_running_at_once_stay_correct(tmp_path):
     """Two CPU devices (one XLA thread each), and per device a forward and both gradients of another convolution,
     which XLA may run at the same time, 50 times. Before the handlers ran one oneDNN call at a time this gave
-    wrong gradients at the first step or deadlocked; with one lock per handler (a forward and a backward at once) it
-    crashed the process now and then."""
+    wrong gradients at the first step or deadlocked."""
+    _run_ok(CONCURRENT, "concurrent oneDNN convolutions hung (deadlock)")
+
+
+OTHER_THREADS = """
+import threading, jax, jax.numpy as jnp, numpy as np
+from pcjax import nn
+rng = np.random.default_rng(0)
+x = jnp.asarray(rng.normal(size=(2, 10, 12, 6)).astype(np.float32))
+w = jnp.asarray(rng.normal(size=(2, 2, 6, 2)).astype(np.float32))
+def grads(impl):
+    f = lambda x, w: jnp.sum(jnp.sin(nn.conv2d(x, w, stride=1, padding=2, impl=impl)))
+    return jax.jit(jax.grad(f, argnums=(0, 1)))(x, w)
+want, results = grads("xla"), []
+for _ in range(4):  # each from a new thread: the primitives were built on the first one
+    thread = threading.Thread(target=lambda: results.append(grads("onednn")))
+    thread.start()
+    thread.join()
+for got in results:
+    for a, b in zip(got, want):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(b))))
+print("ok")
+"""
+
+
+@needs_onednn
+def test_primitives_built_on_one_thread_run_on_another():
+    """XLA runs a handler on whichever of its threads is free, and here on the calling Python thread. This geometry
+    (C_in 6, C_out 2, 2x2 kernel, padding 2) makes oneDNN 2.6 pick x64:gemm:jit for both gradients, which keeps
+    oneDNN's own scratchpad in thread-local storage of the thread that built the primitive: run from another thread
+    it segfaulted every time (2 of 2 before the handlers passed their own scratchpad). 12 of the 36 geometries the
+    per-layer Hypothesis test draws pick that implementation: this crashed its worker now and then."""
+    _run_ok(OTHER_THREADS, "oneDNN convolutions on other threads hung")
+
+
+def _run_ok(script: str, hung: str):
+    """Runs `script` in a fresh interpreter with two CPU devices; it must exit 0 and print ok (a crash is a failure
+    here, not a lost test worker)."""
     env = {**os.environ, "PYTHONPATH": ROOT, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
     try:
         done = subprocess.run(
-            [sys.executable, "-c", CONCURRENT], capture_output=True, text=True, cwd=ROOT, env=env, timeout=240
+            [sys.executable, "-c", script], capture_output=True, text=True, cwd=ROOT, env=env, timeout=240
         )
     except subprocess.TimeoutExpired:
-        pytest.fail("concurrent oneDNN convolutions hung (deadlock)")
-    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr[-2000:]
+        pytest.fail(hung)
+    assert done.returncode == 0 and done.stdout.strip() == "ok", f"exit {done.returncode}: {done.stderr[-2000:]}"
