@@ -137,8 +137,20 @@ def conv2d(x, weight, *, stride: int = 1, padding: int = 0, impl: str | None = N
         return _conv_patches(x, weight, stride, padding)
     if impl != "xla":
         raise ValueError(f"unknown conv2d impl {impl!r}; expected one of {CONV_IMPLS}")
+    if _single_output_with_unread_padding(x.shape[1:3], (kh, kw), stride, padding):
+        x, padding = _pad_hw(x, padding), 0
     pads = ((padding, padding), (padding, padding))
     return jax.lax.conv_general_dilated(x, weight, (stride, stride), pads, dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+def _single_output_with_unread_padding(hw, kernel_hw, stride: int, padding: int) -> bool:
+    """Whether an axis has one output position and trailing padded rows that no window reads. There (an input of 1,
+    a kernel of 2, stride 2, padding 1) XLA's algebraic simplifier aborts the process while compiling the gradient
+    of a padded convolution (jaxlib 0.10.2: "Window dimensions do not match RHS shape"; the only one of 190
+    geometries with kernels 2-5, strides 2-3, paddings 0-k and inputs 1-6 that did), so conv2d pads the input
+    itself first: the same values."""
+    spans = [n + 2 * padding - k for n, k in zip(hw, kernel_hw, strict=True)]
+    return padding > 0 and any(span // stride == 0 and span % stride for span in spans)
 
 
 def batch_norm_init(num_features: int):

@@ -94,6 +94,37 @@ def test_onednn_path_equals_the_plain_convolution(case):
     _check_impl("onednn", case)
 
 
+def _conv_and_grads_float64(x, w, stride, padding, cotangent):
+    """Direct float64 convolution (window by window) and its VJP, the reference for the plain path's edge cases."""
+    n, h, wd, _ = x.shape
+    k = w.shape[0]
+    xp = np.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
+    y = np.zeros(cotangent.shape)
+    dxp, dw = np.zeros_like(xp), np.zeros_like(w)
+    for i in range(y.shape[1]):
+        for j in range(y.shape[2]):
+            rows, cols = slice(i * stride, i * stride + k), slice(j * stride, j * stride + k)
+            y[:, i, j] = np.einsum("nhwc,hwcd->nd", xp[:, rows, cols], w)
+            dxp[:, rows, cols] += np.einsum("nd,hwcd->nhwc", cotangent[:, i, j], w)
+            dw += np.einsum("nhwc,nd->hwcd", xp[:, rows, cols], cotangent[:, i, j])
+    return y, dxp[:, padding : padding + h, padding : padding + wd], dw
+
+
+@pytest.mark.parametrize("hw", [(1, 8), (8, 1), (1, 1)])
+def test_plain_path_gradient_of_a_one_pixel_axis_with_unread_padding(hw):
+    """An axis of 1 with kernel 2, stride 2, padding 1 (one output, one padded row no window reads): XLA's
+    algebraic simplifier aborted the process compiling this gradient; nn.conv2d pads the input itself there."""
+    rng = np.random.default_rng(sum(hw))
+    x, w = rng.normal(size=(2, *hw, 3)), rng.normal(size=(2, 2, 3, 4))
+    ho, wo = nn.conv_output_hw(hw, (2, 2), stride=2, padding=1)
+    cotangent = rng.normal(size=(2, ho, wo, 4))
+    got = conv_and_grads(
+        "xla", *(jnp.asarray(a, jnp.float32) for a in (x, w)), 2, 1, jnp.asarray(cotangent, jnp.float32)
+    )
+    for g, want in zip(got, _conv_and_grads_float64(x, w, 2, 1, cotangent), strict=True):
+        assert_close(g, want, GRAD_TOL)
+
+
 @pytest.mark.parametrize("dtype", [jnp.bfloat16])
 def test_fast_paths_keep_the_activation_dtype(dtype):
     x = jnp.ones((1, 6, 6, 4), dtype)
