@@ -4,9 +4,10 @@ Every fast path of pcjax.nn.conv2d ("onednn": oneDNN's kernels through XLA FFI, 
 1x1 kernels as slice + matmul; "patches": shifted slices + matmul) is compared with lax.conv_general_dilated
 ("xla"), forward and both gradients, on random shapes and values; the ResNet forward and its parameter gradients
 with the paths conv_impl picks on this backend (with oneDNN and without) are compared with the all-"xla" model.
-Tolerances (float32): one layer, forward 1e-5 of the output's largest magnitude (plus 1e-5 relative), gradients
-2e-5 of their largest magnitude (sums of up to kH·kW·C_in products reordered, nothing else differs); whole networks
-against the same network in float64, that or ACCURACY_FACTOR times the plain float32 network's error.
+Tolerances (float32): one layer, each element of the output and of both gradients within ROUNDING_TOL of the sum
+of the absolute products behind it (sums reordered, nothing else differs; a wrong index, stride or padding is off by
+the order of those products); whole networks against the same network in float64, within FWD_TOL / GRAD_TOL of
+each output's largest magnitude, or ACCURACY_FACTOR times the plain float32 network's error.
 """
 
 import json
@@ -27,6 +28,7 @@ from tests.support.examples import examples
 needs_onednn = pytest.mark.skipif(not onednn.enabled(), reason=f"oneDNN extension: {onednn.status()['reason']}")
 
 FWD_TOL, GRAD_TOL = 1e-5, 2e-5
+ROUNDING_TOL = 1e-5  # of the sum of absolute products behind an element (one layer; _check_impl)
 # oneDNN's float32 kernels sum in their own blocked order: over a ResNet-50's outputs and gradients (64 px, below)
 # their error against float64 measured median 1.6e-6, 90th percentile 1.1e-5, worst 2.0e-5 of each output's largest
 # magnitude, against 1.0e-6 / 7.9e-6 / 1.1e-5 for XLA's own kernels: rounding, up to about twice XLA's. A wrong
@@ -61,6 +63,10 @@ def conv_cases(draw, kernels):
 
 
 def _check_impl(impl, case):
+    """impl's output and both gradients against the plain path's, element by element, within ROUNDING_TOL of the
+    sum of the absolute products behind each element (the same convolution of |x|, |w|, |cotangent|): the float32
+    rounding bound of a reordered sum, which a value that cancels to near 0 needs (a 1x1 kernel's gradient summed
+    over 160 pixels to 0.016 from terms of order 1 differed by 1.6e-6: 1e-4 of itself, 2e-8 of its terms)."""
     n, h, w, cin, cout, k, stride, padding, seed = case
     rng = np.random.default_rng(seed)
     x = jnp.asarray(rng.normal(size=(n, h, w, cin)).astype(np.float32))
@@ -69,10 +75,13 @@ def _check_impl(impl, case):
     cotangent = jnp.asarray(rng.normal(size=(n, ho, wo, cout)).astype(np.float32))
     want = conv_and_grads("xla", x, weight, stride, padding, cotangent)
     got = conv_and_grads(impl, x, weight, stride, padding, cotangent)
+    bounds = conv_and_grads("xla", jnp.abs(x), jnp.abs(weight), stride, padding, jnp.abs(cotangent))
     assert got[0].shape == want[0].shape == (n, ho, wo, cout)
-    assert_close(got[0], want[0], FWD_TOL)
-    assert_close(got[1], want[1], GRAD_TOL)  # d/dx
-    assert_close(got[2], want[2], GRAD_TOL)  # d/dweight
+    for name, g, wnt, bound in zip(("output", "d/dx", "d/dweight"), got, want, bounds, strict=True):
+        error = np.abs(np.asarray(g, np.float64) - np.asarray(wnt, np.float64))
+        assert np.all(error <= ROUNDING_TOL * np.asarray(bound, np.float64)), (
+            f"{name}: worst error / bound {float(np.max(error / np.maximum(np.asarray(bound), 1e-30))):.2e}"
+        )
 
 
 @settings(max_examples=examples(25), deadline=None)
