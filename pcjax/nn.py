@@ -94,12 +94,16 @@ def _pad_hw(x, padding: int):
     return x if not padding else jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
 
 
+def strided_pixels(x, stride: int, padding: int):
+    """The pixels a 1x1 convolution with `stride` and `padding` reads: x (N, H, W, C) zero-padded, then every
+    stride-th row and column -> (N, H', W', C)."""
+    x = _pad_hw(x, padding)
+    return x[:, ::stride, ::stride, :] if stride > 1 else x
+
+
 def _conv_dot(x, weight, stride: int, padding: int):
     """1x1 convolution as slice + matmul."""
-    x = _pad_hw(x, padding)
-    if stride > 1:
-        x = x[:, ::stride, ::stride, :]
-    return _contract_channels(x, weight[0, 0])
+    return _contract_channels(strided_pixels(x, stride, padding), weight[0, 0])
 
 
 def _conv_patches(x, weight, stride: int, padding: int):

@@ -28,7 +28,6 @@ import tempfile
 from importlib import resources
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 ENV_MODE = "PCJAX_ONEDNN"
@@ -167,10 +166,10 @@ def conv2d(x, w, stride: int, padding: int):
     (oneDNN issue #6035, open; on 2.6.3 here with AVX-512 and 2-8 threads: C_in 1-15, in a sweep of maps up to 17 px
     the even square ones). The handlers refuse that geometry outright. Cost at ResNet-50's three strided 1x1
     convolutions (B = 32): the same values, backward within 5 % of oneDNN's strided kernel."""
+    from pcjax.nn import strided_pixels  # here: pcjax.nn imports this module
+
     if w.shape[:2] == (1, 1) and stride > 1:
-        if padding:
-            x = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
-        return _conv2d(x[:, ::stride, ::stride, :], w, 1, 0)
+        return _conv2d(strided_pixels(x, stride, padding), w, 1, 0)
     return _conv2d(x, w, stride, padding)
 
 

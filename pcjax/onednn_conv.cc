@@ -135,13 +135,12 @@ std::shared_ptr<Compiled> Build(const Pd& pd, const memory::desc& weights, const
   return c;
 }
 
+// The cached primitive for (kind, g), built on first use. Only called inside Run, under its lock.
 std::shared_ptr<Compiled> Lookup(Kind kind, const Geometry& g) {
-  static std::mutex mutex;
   static std::map<std::array<int64_t, 12>, std::shared_ptr<Compiled>> cache;
   std::array<int64_t, 12> key{static_cast<int64_t>(kind), g.src[0], g.src[1], g.src[2], g.src[3], g.dst[1],
                               g.dst[2],                   g.dst[3], g.weights[2], g.weights[3], g.strides[0],
                               g.padding[0]};
-  std::lock_guard<std::mutex> lock(mutex);
   auto found = cache.find(key);
   if (found != cache.end()) return found->second;
   std::shared_ptr<Compiled> c;
@@ -159,7 +158,7 @@ std::shared_ptr<Compiled> Lookup(Kind kind, const Geometry& g) {
   return c;
 }
 
-// Runs `body` on a fresh stream and turns oneDNN's exceptions into FFI errors. One call at a time per process:
+// The lock Run holds: one oneDNN call at a time per process.
 // XLA runs independent operations concurrently (the two gradients of one convolution; one thread per device with
 // several CPU devices), but each oneDNN call already spreads over every core through OpenMP, and two at once are
 // unsafe: in the build of oneDNN measured (Debian's 2.6, OpenMP) concurrent calls deadlocked in the weight
@@ -171,8 +170,8 @@ std::mutex& OneAtATime() {
 }
 
 // The process's one scratchpad buffer (64-byte aligned), grown to what `c`'s convolution and reorder need; it
-// stays at the largest size asked for. Only called inside Run, once per call before anything runs: calls run one
-// at a time, and the reorder and the convolution of one call run in order on one stream.
+// stays at the largest size asked for. Called by Run, once per call before anything runs: calls run one at a time,
+// and the reorder and the convolution of one call run in order on one stream.
 void* ScratchpadFor(const Compiled& c) {
   static std::unique_ptr<std::byte[]> buffer;
   static size_t capacity = 0;
@@ -186,12 +185,15 @@ void* ScratchpadFor(const Compiled& c) {
   return reinterpret_cast<void*>((address + kAlign - 1) / kAlign * kAlign);
 }
 
+// Runs `body(c, scratchpad, stream)` with the primitive for (kind, g) and the process's scratchpad, on a fresh
+// stream, and turns oneDNN's exceptions into FFI errors.
 template <typename Body>
-ffi::Error Run(Body body) {
+ffi::Error Run(Kind kind, const Geometry& g, Body body) {
   std::lock_guard<std::mutex> lock(OneAtATime());
   try {
     dnnl::stream stream(Engine());
-    body(stream);
+    auto c = Lookup(kind, g);
+    body(*c, ScratchpadFor(*c), stream);
     stream.wait();
   } catch (const dnnl::error& e) {
     return ffi::Error::Internal(std::string("pcjax onednn conv: oneDNN: ") + e.what());
@@ -217,13 +219,11 @@ ffi::Error Forward(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w, ffi::Result
                    int64_t padding) {
   auto g = MakeGeometry(x.dimensions(), w.dimensions(), y->dimensions(), stride, padding);
   if (g.has_error()) return g.error();
-  return Run([&](dnnl::stream& stream) {
-    auto c = Lookup(Kind::kForward, *g);
-    void* scratchpad = ScratchpadFor(*c);
-    memory kernel = KernelFor(*c, *g, w.typed_data(), scratchpad, stream);
+  return Run(Kind::kForward, *g, [&](Compiled& c, void* scratchpad, dnnl::stream& stream) {
+    memory kernel = KernelFor(c, *g, w.typed_data(), scratchpad, stream);
     memory src(Activations(g->src), Engine(), x.typed_data()), dst(Activations(g->dst), Engine(), y->typed_data());
-    memory scratch(c->conv_scratchpad, Engine(), scratchpad);
-    c->conv.execute(stream, {{DNNL_ARG_SRC, src},
+    memory scratch(c.conv_scratchpad, Engine(), scratchpad);
+    c.conv.execute(stream, {{DNNL_ARG_SRC, src},
                              {DNNL_ARG_WEIGHTS, kernel},
                              {DNNL_ARG_DST, dst},
                              {DNNL_ARG_SCRATCHPAD, scratch}});
@@ -234,14 +234,12 @@ ffi::Error BackwardData(ffi::Buffer<ffi::F32> dy, ffi::Buffer<ffi::F32> w, ffi::
                         int64_t stride, int64_t padding) {
   auto g = MakeGeometry(dx->dimensions(), w.dimensions(), dy.dimensions(), stride, padding);
   if (g.has_error()) return g.error();
-  return Run([&](dnnl::stream& stream) {
-    auto c = Lookup(Kind::kBackwardData, *g);
-    void* scratchpad = ScratchpadFor(*c);
-    memory kernel = KernelFor(*c, *g, w.typed_data(), scratchpad, stream);
+  return Run(Kind::kBackwardData, *g, [&](Compiled& c, void* scratchpad, dnnl::stream& stream) {
+    memory kernel = KernelFor(c, *g, w.typed_data(), scratchpad, stream);
     memory diff_dst(Activations(g->dst), Engine(), dy.typed_data());
     memory diff_src(Activations(g->src), Engine(), dx->typed_data());
-    memory scratch(c->conv_scratchpad, Engine(), scratchpad);
-    c->conv.execute(stream, {{DNNL_ARG_DIFF_DST, diff_dst},
+    memory scratch(c.conv_scratchpad, Engine(), scratchpad);
+    c.conv.execute(stream, {{DNNL_ARG_DIFF_DST, diff_dst},
                              {DNNL_ARG_WEIGHTS, kernel},
                              {DNNL_ARG_DIFF_SRC, diff_src},
                              {DNNL_ARG_SCRATCHPAD, scratch}});
@@ -252,18 +250,16 @@ ffi::Error BackwardWeights(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> dy, ff
                            int64_t stride, int64_t padding) {
   auto g = MakeGeometry(x.dimensions(), dw->dimensions(), dy.dimensions(), stride, padding);
   if (g.has_error()) return g.error();
-  return Run([&](dnnl::stream& stream) {
-    auto c = Lookup(Kind::kBackwardWeights, *g);
-    void* scratchpad = ScratchpadFor(*c);
+  return Run(Kind::kBackwardWeights, *g, [&](Compiled& c, void* scratchpad, dnnl::stream& stream) {
     memory hwio(HwioWeights(*g), Engine(), dw->typed_data());
-    memory diff_weights = c->needs_reorder ? c->kernel : hwio;
+    memory diff_weights = c.needs_reorder ? c.kernel : hwio;
     memory src(Activations(g->src), Engine(), x.typed_data()), diff_dst(Activations(g->dst), Engine(), dy.typed_data());
-    memory scratch(c->conv_scratchpad, Engine(), scratchpad);
-    c->conv.execute(stream, {{DNNL_ARG_SRC, src},
+    memory scratch(c.conv_scratchpad, Engine(), scratchpad);
+    c.conv.execute(stream, {{DNNL_ARG_SRC, src},
                              {DNNL_ARG_DIFF_DST, diff_dst},
                              {DNNL_ARG_DIFF_WEIGHTS, diff_weights},
                              {DNNL_ARG_SCRATCHPAD, scratch}});
-    if (c->needs_reorder) ReorderWeights(*c, diff_weights, hwio, scratchpad, stream);
+    if (c.needs_reorder) ReorderWeights(c, diff_weights, hwio, scratchpad, stream);
   });
 }
 
