@@ -14,7 +14,7 @@ reports. --images writes viewpoints.csv, viewpoints.json and one PNG per image w
 
     python evaluate.py --weights W --mcap in.mcap --image-topic /camera/image [--boxes-topic /detections] --out out.mcap
 
-runs on a robot recording (ROS 2 / Foxglove MCAP): the same as `python -m pcjax.mcap_io` (docs/mcap.md).
+runs on a robot recording (ROS 2 / Foxglove MCAP): the same as `python -m pcjax.mcap` (docs/mcap.md).
 """
 
 import argparse
@@ -93,9 +93,9 @@ def _threshold(text: str) -> float:
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if "--mcap" in argv:
-        from pcjax import mcap_io
+        from pcjax.mcap.__main__ import main as mcap_main
 
-        return mcap_io.main(argv)
+        return mcap_main(argv)
     args = parse_args(argv)
     from pcjax import protocols
 

@@ -1,4 +1,4 @@
-"""Memory of pcjax.mcap_io against recording length: resident memory (RSS, MiB) of a process annotating recordings
+"""Memory of pcjax.mcap against recording length: resident memory (RSS, MiB) of a process annotating recordings
 of N frames, sampled as the frames go by, and its peak, for several N. Flat figures mean constant memory: the
 reader streams chunk by chunk and the predictor holds one batch of frames, whatever the length of the recording.
 
@@ -46,7 +46,7 @@ def write_recording(path, frames: int, width: int, height: int, seed: int = 0) -
     from mcap.writer import Writer
     from mcap_protobuf.schema import register_schema
 
-    from pcjax import mcap_io
+    from pcjax import mcap as pcjax_mcap
 
     rng = np.random.default_rng(seed)
     pool = [cv2.imencode(".jpg", synthetic_frame(rng, height, width))[1].tobytes() for _ in range(16)]
@@ -55,7 +55,7 @@ def write_recording(path, frames: int, width: int, height: int, seed: int = 0) -
         writer.start()
         images = writer.register_channel("/camera/image", "protobuf", register_schema(writer, CompressedImage))
         schema = writer.register_schema(
-            "pcjax.Detections", "jsonschema", json.dumps(mcap_io.DETECTIONS_SCHEMA).encode()
+            "pcjax.Detections", "jsonschema", json.dumps(pcjax_mcap.DETECTIONS_SCHEMA).encode()
         )
         boxes = writer.register_channel("/detections", "json", schema)
         for k in range(frames):
@@ -86,7 +86,8 @@ def child(weights: str, recording: str, out: str, frames: int) -> dict:
     """Annotate `recording` in this process -> {"samples": [[frames done, RSS MiB], ...], "peak_mib", "frames"}."""
     import time
 
-    from pcjax import evaluation, mcap_io
+    from pcjax import evaluation
+    from pcjax import mcap as pcjax_mcap
 
     params, state, _ = evaluation.load_weights(weights)
     samples, every = [], max(frames // SAMPLES, 1)
@@ -96,7 +97,7 @@ def child(weights: str, recording: str, out: str, frames: int) -> dict:
             samples.append([done, round(rss_mib(), 1)])
 
     start = time.perf_counter()
-    report = mcap_io.annotate_recording(
+    report = pcjax_mcap.annotate_recording(
         params,
         state,
         recording,

@@ -1,4 +1,4 @@
-"""pcjax.mcap_io: recordings written with the official writers (mcap, mcap-ros2-support, mcap-protobuf-support with
+"""pcjax.mcap: recordings written with the official writers (mcap, mcap-ros2-support, mcap-protobuf-support with
 the Foxglove protobuf schemas) in every supported encoding, processed, and read back with the official readers."""
 
 import base64
@@ -19,8 +19,10 @@ from mcap_protobuf.schema import register_schema
 from mcap_ros2.writer import Writer as Ros2Writer
 from scipy.spatial.transform import Rotation
 
-from pcjax import evaluation, inference, mcap_io, model
+from pcjax import evaluation, inference, model
+from pcjax import mcap as pcjax_mcap
 from pcjax.geometry import euler_to_matrix
+from pcjax.mcap.__main__ import main as mcap_main
 
 T0 = 1_700_000_000 * 10**9  # ns
 FRAME_NS = 100_000_000  # 10 frames/s
@@ -85,7 +87,7 @@ def boxes_channel(writer, kind: str):
     """Channel id of BOXES_TOPIC: JSON detections, or foxglove.ImageAnnotations in protobuf or JSON."""
     if kind == "detections":
         schema = writer.register_schema(
-            "pcjax.Detections", "jsonschema", json.dumps(mcap_io.DETECTIONS_SCHEMA).encode()
+            "pcjax.Detections", "jsonschema", json.dumps(pcjax_mcap.DETECTIONS_SCHEMA).encode()
         )
         return writer.register_channel(BOXES_TOPIC, "json", schema)
     if kind == "annotations-json":
@@ -178,7 +180,7 @@ def read_output(path):
 def run(weights, source, out, **kwargs):
     path, params, state = weights
     kwargs.setdefault("image_topics", [IMAGE_TOPIC])
-    return mcap_io.annotate_recording(params, state, str(source), str(out), image_size=32, batch_size=4, **kwargs)
+    return pcjax_mcap.annotate_recording(params, state, str(source), str(out), image_size=32, batch_size=4, **kwargs)
 
 
 def assert_angles_of(weights, viewpoints, image, boxes=None):
@@ -213,9 +215,9 @@ def test_each_encoding_gives_the_predictions_of_its_frames(weights, tmp_path, ki
     else:
         write_ros2(source, frames, kind)
     report = run(weights, source, out, metadata={"pcjax.command": {"argv": "test"}})
-    assert (report.frames, report.objects, report.exit_code) == (frames, frames, mcap_io.EXIT_OK)
+    assert (report.frames, report.objects, report.exit_code) == (frames, frames, pcjax_mcap.EXIT_OK)
     messages, metadata, summary = read_output(out)
-    viewpoints, annotated = messages[mcap_io.VIEWPOINTS_TOPIC], messages[mcap_io.annotated_topic(IMAGE_TOPIC)]
+    viewpoints, annotated = messages[pcjax_mcap.VIEWPOINTS_TOPIC], messages[pcjax_mcap.annotated_topic(IMAGE_TOPIC)]
     assert len(viewpoints) == len(annotated) == frames
     assert {s.name for s in summary.schemas.values()} == {"pcjax.ObjectViewpoints", "foxglove.CompressedImage"}
     assert summary.statistics.message_count == 2 * frames and summary.chunk_indexes
@@ -299,9 +301,9 @@ def test_boxes_are_matched_to_frames_by_timestamp(weights, tmp_path, kind):
     source, out = tmp_path / "in.mcap", tmp_path / "out.mcap"
     write_foxglove_protobuf(source, image_messages(5) + boxes_messages(kind), boxes_kind=kind)
     report = run(weights, source, out, boxes_topic=BOXES_TOPIC, max_skew_ms=50)
-    assert report.exit_code == mcap_io.EXIT_OK and report.unmatched_detections == 1
+    assert report.exit_code == pcjax_mcap.EXIT_OK and report.unmatched_detections == 1
     messages, metadata, _ = read_output(out)
-    viewpoints = [decoded for _, _, decoded in messages[mcap_io.VIEWPOINTS_TOPIC]]
+    viewpoints = [decoded for _, _, decoded in messages[pcjax_mcap.VIEWPOINTS_TOPIC]]
     assert [len(v["objects"]) for v in viewpoints] == OBJECTS_PER_FRAME
     for k, found in enumerate(viewpoints):
         boxes = [_xywh_box(*b) for b in BOXES[k][0]] if OBJECTS_PER_FRAME[k] else np.zeros((0, 4))
@@ -339,18 +341,18 @@ def test_a_recording_cut_or_corrupt_inside_a_chunk_keeps_the_frames_before_it(
     else:  # the index is intact, the chunk's compressed bytes are not
         data[middle : middle + 64] = bytes(64)
         source.write_bytes(data)
-    status = mcap_io.main(["--weights", weights[0], "--mcap", str(source), "--image-topic", IMAGE_TOPIC,
+    status = mcap_main(["--weights", weights[0], "--mcap", str(source), "--image-topic", IMAGE_TOPIC,
                            "--out", str(out), "--batch-size", "4"])  # fmt: skip
-    assert status == mcap_io.EXIT_CUT
+    assert status == pcjax_mcap.EXIT_CUT
     stderr = capsys.readouterr().err
     assert f"input cut: {message}" in stderr
     assert f"the last message read was {IMAGE_TOPIC} message" in stderr and "foxglove.CompressedImage" in stderr
     messages, metadata, summary = read_output(out)  # a finished, indexed file
     before = [t for t in (stamp(k) for k in range(24)) if t < cut_chunk.message_start_time]
-    assert [m.log_time for _, m, _ in messages[mcap_io.VIEWPOINTS_TOPIC]] == before
+    assert [m.log_time for _, m, _ in messages[pcjax_mcap.VIEWPOINTS_TOPIC]] == before
     assert summary.statistics.message_count == 2 * len(before)
     assert metadata["pcjax.run"]["cut"].startswith(message)
-    assert metadata["pcjax.run"]["exit_code"] == str(mcap_io.EXIT_CUT)
+    assert metadata["pcjax.run"]["exit_code"] == str(pcjax_mcap.EXIT_CUT)
     assert json.loads(metadata["pcjax.weights"]["image_size"]) == 32 and metadata["pcjax.weights"]["arch"] == "resnet18"
     assert "--image-topic /camera/image" in metadata["pcjax.command"]["argv"]
 
@@ -369,9 +371,9 @@ def test_bad_messages_are_skipped_named_and_counted(weights, tmp_path, capsys):
             writer.add_message(good, log_time=stamp(k), publish_time=stamp(k), data=image.SerializeToString())
             writer.add_message(other, log_time=stamp(k) + 1, publish_time=stamp(k), data=b"{}")
         writer.finish()
-    status = mcap_io.main(["--weights", weights[0], "--mcap", str(source), "--image-topic", IMAGE_TOPIC,
+    status = mcap_main(["--weights", weights[0], "--mcap", str(source), "--image-topic", IMAGE_TOPIC,
                            "--image-topic", "/other", "--out", str(out)])  # fmt: skip
-    assert status == mcap_io.EXIT_SKIPPED
+    assert status == pcjax_mcap.EXIT_SKIPPED
     stderr = capsys.readouterr().err
     assert (f"skipped: {IMAGE_TOPIC} message 1 (schema 'foxglove.CompressedImage', log time 1700000000.100000000 s): "
             "undecodable image: cannot decode 12 bytes of png image data") in stderr  # fmt: skip
@@ -379,7 +381,7 @@ def test_bad_messages_are_skipped_named_and_counted(weights, tmp_path, capsys):
         "skipped: /other message 0 (schema 'acme.Picture', log time 1700000000.000000001 s): unknown schema" in stderr
     )
     messages, metadata, _ = read_output(out)
-    assert [m.log_time for _, m, _ in messages[mcap_io.VIEWPOINTS_TOPIC]] == [stamp(0), stamp(2)]
+    assert [m.log_time for _, m, _ in messages[pcjax_mcap.VIEWPOINTS_TOPIC]] == [stamp(0), stamp(2)]
     skipped = metadata["pcjax.skipped"]
     assert skipped["total"] == "4"
     assert skipped[f"{IMAGE_TOPIC}: undecodable image"] == "1"
@@ -391,11 +393,11 @@ def test_missing_topics_and_non_mcap_input_fail_before_writing(weights, tmp_path
     source, out = tmp_path / "in.mcap", tmp_path / "out.mcap"
     write_foxglove_protobuf(source, image_messages(1))
     args = ["--weights", weights[0], "--out", str(out)]
-    assert mcap_io.main([*args, "--mcap", str(source), "--image-topic", "/nope"]) == mcap_io.EXIT_FAILED
+    assert mcap_main([*args, "--mcap", str(source), "--image-topic", "/nope"]) == pcjax_mcap.EXIT_FAILED
     assert "no topic /nope in the recording; its topics: /camera/image (1)" in capsys.readouterr().err
     text = tmp_path / "notes.mcap"
     text.write_text("hello, not a recording")
-    assert mcap_io.main([*args, "--mcap", str(text), "--image-topic", IMAGE_TOPIC]) == mcap_io.EXIT_FAILED
+    assert mcap_main([*args, "--mcap", str(text), "--image-topic", IMAGE_TOPIC]) == pcjax_mcap.EXIT_FAILED
     assert "not an MCAP file" in capsys.readouterr().err
     assert not out.exists() and not list(tmp_path.glob(".tmp-*"))
 
@@ -405,7 +407,7 @@ def test_quaternions_are_those_of_scipy():
     angles = np.concatenate([rng.uniform([0, -90, -180], [360, 90, 180], (200, 3)),
                              [[0, 90, 0], [180, 0, 0], [0, 0, 180], [90, 0, 180], [0, -90, 0]]])  # fmt: skip
     rotations = np.asarray(euler_to_matrix(angles), np.float64)
-    got = mcap_io.matrix_to_quaternion(rotations)
+    got = pcjax_mcap.matrix_to_quaternion(rotations)
     want = Rotation.from_matrix(rotations).as_quat()  # (x, y, z, w)
     want *= np.where(want[:, 3:] < 0, -1, 1)
     assert np.all(got[:, 3] >= 0)
@@ -417,31 +419,31 @@ def test_merge_orders_neighbouring_chunks_by_log_time():
     def batch(*times):
         return [(None, None, Message(channel_id=1, sequence=0, log_time=t, publish_time=t, data=b"")) for t in times]
 
-    merged = mcap_io.merge_in_log_time([batch(1, 5, 3), batch(4, 9), batch(8, 10)])
+    merged = pcjax_mcap.merge_in_log_time([batch(1, 5, 3), batch(4, 9), batch(8, 10)])
     assert [m.log_time for _, _, m in merged] == [1, 3, 4, 5, 8, 9, 10]
 
     def cut():
         yield batch(2, 1)
-        raise mcap_io.RecordingCut("cut")
+        raise pcjax_mcap.RecordingCut("cut")
 
-    merged = mcap_io.merge_in_log_time(cut())
+    merged = pcjax_mcap.merge_in_log_time(cut())
     assert [next(merged)[2].log_time, next(merged)[2].log_time] == [1, 2]
-    with pytest.raises(mcap_io.RecordingCut):
+    with pytest.raises(pcjax_mcap.RecordingCut):
         next(merged)
 
 
 def test_boxes_go_to_their_nearest_frame():
     def frame(k, t_ms):
-        position = mcap_io.Position(IMAGE_TOPIC, "", k, t_ms * 10**6)
-        return mcap_io.FrameMessage(position, t_ms * 10**6, t_ms * 10**6, "camera", None)
+        position = pcjax_mcap.Position(IMAGE_TOPIC, "", k, t_ms * 10**6)
+        return pcjax_mcap.FrameMessage(position, t_ms * 10**6, t_ms * 10**6, "camera", None)
 
     def boxes(t_ms, frame_id=""):
-        position = mcap_io.Position(BOXES_TOPIC, "", 0, t_ms * 10**6)
-        return mcap_io.Detections(position, t_ms * 10**6, frame_id, np.zeros((1, 4)))
+        position = pcjax_mcap.Position(BOXES_TOPIC, "", 0, t_ms * 10**6)
+        return pcjax_mcap.Detections(position, t_ms * 10**6, frame_id, np.zeros((1, 4)))
 
-    matcher = mcap_io.BoxMatcher(max_skew_ns=50 * 10**6, delay_ns=100 * 10**6)
+    matcher = pcjax_mcap.BoxMatcher(max_skew_ns=50 * 10**6, delay_ns=100 * 10**6)
     for item in (frame(0, 0), boxes(35), frame(1, 30), frame(2, 60), boxes(61, "other camera")):
-        (matcher.add_frame if isinstance(item, mcap_io.FrameMessage) else matcher.add_detections)(item)
+        (matcher.add_frame if isinstance(item, pcjax_mcap.FrameMessage) else matcher.add_detections)(item)
     matched = {f.position.index: d.stamp // 10**6 for f, d in matcher.ready(1000 * 10**6) if len(d.boxes)}
     assert matched == {1: 35}  # 35 ms is within 50 ms of frame 0 too, but nearer to frame 1
     assert matcher.unmatched == 1
