@@ -1,4 +1,4 @@
-"""Numpy + OpenCV renderer of assembled 3-D shapes with the annotations' camera model (DESIGN.md).
+"""Numpy + OpenCV renderer of assembled 3-D shapes with the annotations' camera model (docs/conventions.md, section 3).
 
 Object frame: x is the object's left-right axis (mirror-symmetric shapes are symmetric about the plane x = 0),
 y front-back, z up. Every mesh is centred on its bounding-box centre and scaled to a bounding sphere of radius 1
@@ -152,8 +152,10 @@ def _polygon_in_plane(polygon, axis: str, position: float):
 
 def _newell_normal(points):
     """(k, 3) planar polygon -> (3,) unnormalised normal, right-handed with the vertex order."""
-    nxt = np.roll(points, -1, axis=0)
-    return np.cross(points, nxt).sum(axis=0)
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    following = np.append(np.arange(1, len(points)), 0)
+    x1, y1, z1 = x[following], y[following], z[following]
+    return np.array([(y * z1 - z * y1).sum(), (z * x1 - x * z1).sum(), (x * y1 - y * x1).sum()])
 
 
 def loft(polygon_low, polygon_high, axis: str, low: float, high: float, colour):
@@ -334,17 +336,18 @@ def _edges(faces):
     return {tuple(sorted((f[j], f[(j + 1) % len(f)]))) for f in faces for j in range(len(f))}
 
 
-def _separator(part_p: Part, part_q: Part, tolerance: float, where: str):
-    """Plane (n, c), ‖n‖ = 1, with part_p in n·x ≥ c and part_q in n·x ≤ c; raises if the parts interpenetrate."""
+def _separator(plane_p, plane_q, tolerance: float, where: str):
+    """Plane (n, c), ‖n‖ = 1, with part p in n·x ≥ c and part q in n·x ≤ c; raises if the parts interpenetrate.
+    plane_p, plane_q: (part, (F, 3) outward face normals, (F,) offsets) as `_face_planes` gives them."""
+    part_p, normals_p, offsets_p = plane_p
+    part_q, normals_q, offsets_q = plane_q
     vp, vq = part_p.vertices, part_q.vertices
-    candidates = []
-    normals, offsets = _face_planes(vq, part_q.faces)  # faces of q: q is on the negative side already
-    candidates += list(zip(normals, offsets, strict=True))
-    normals, offsets = _face_planes(vp, part_p.faces)
-    candidates += list(zip(-normals, -offsets, strict=True))
-    for n, c in candidates:
-        if np.all(vp @ n >= c - tolerance) and np.all(vq @ n <= c + tolerance):
-            return np.append(n, c)
+    normals = np.concatenate([normals_q, -normals_p])  # faces of q (q on the negative side already), then of p
+    offsets = np.concatenate([offsets_q, -offsets_p])
+    fits = np.all(vp @ normals.T >= offsets - tolerance, axis=0) & np.all(vq @ normals.T <= offsets + tolerance, axis=0)
+    if fits.any():
+        k = int(np.argmax(fits))
+        return np.append(normals[k], offsets[k])
     for a0, a1 in _edges(part_p.faces):
         for b0, b1 in _edges(part_q.faces):
             n = np.cross(vp[a1] - vp[a0], vq[b1] - vq[b0])
@@ -390,19 +393,15 @@ def _variant_stretch(shape: str, variant: int):
     return rng.uniform(0.78, 1.28, size=3)
 
 
-@functools.cache
-def mesh(shape: str, variant: int = 0) -> Mesh:
-    """The normalised mesh of `shape` (one of SHAPES), CAD variant `variant` in [0, NUM_VARIANTS)."""
-    if shape not in _BUILDERS:
-        raise ValueError(f"unknown shape {shape!r}; expected one of {SHAPES}")
-    stretch = _variant_stretch(shape, variant)
-    parts = [Part(p.vertices * stretch, p.faces, p.colour) for p in _BUILDERS[shape]()]
+def assemble(parts, *, symmetric: bool, name: str) -> Mesh:
+    """The renderable mesh of a union of convex parts (object units), centred on its bounding-box centre and scaled
+    to a bounding sphere of radius 1. symmetric: mirror-symmetric about x = 0 (both x sides get one tint).
+    Raises ValueError naming `name` when two parts interpenetrate."""
     everything = np.concatenate([p.vertices for p in parts])
     middle = (everything.min(axis=0) + everything.max(axis=0)) / 2.0
     radius = np.linalg.norm(everything - middle, axis=1).max()
     parts = [Part((p.vertices - middle) / radius, p.faces, p.colour) for p in parts]
 
-    symmetric = shape in MIRROR_SYMMETRIC
     vertices, faces, normals, centres, colours, ranges = [], [], [], [], [], []
     base = 0
     planes = [(part, *_face_planes(part.vertices, part.faces)) for part in parts]
@@ -425,7 +424,7 @@ def mesh(shape: str, variant: int = 0) -> Mesh:
     separators = np.zeros((count, count, 4))
     for p in range(count):
         for q in range(p + 1, count):
-            plane = _separator(parts[p], parts[q], tolerance=1e-7, where=f"shape {shape!r} parts {p} and {q}")
+            plane = _separator(planes[p], planes[q], tolerance=1e-7, where=f"shape {name!r} parts {p} and {q}")
             separators[p, q], separators[q, p] = plane, -plane
     return Mesh(
         vertices=np.concatenate(vertices),
@@ -439,6 +438,16 @@ def mesh(shape: str, variant: int = 0) -> Mesh:
         part_centres=np.array([p.vertices.mean(axis=0) for p in parts]),
         separators=separators,
     )
+
+
+@functools.cache
+def mesh(shape: str, variant: int = 0) -> Mesh:
+    """The normalised mesh of `shape` (one of SHAPES), CAD variant `variant` in [0, NUM_VARIANTS)."""
+    if shape not in _BUILDERS:
+        raise ValueError(f"unknown shape {shape!r}; expected one of {SHAPES}")
+    stretch = _variant_stretch(shape, variant)
+    parts = [Part(p.vertices * stretch, p.faces, p.colour) for p in _BUILDERS[shape]()]
+    return assemble(parts, symmetric=shape in MIRROR_SYMMETRIC, name=shape)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -496,8 +505,14 @@ def shaded_colours(shape_mesh: Mesh, azimuth_deg: float, elevation_deg: float):
     return np.clip(shape_mesh.colours * shade[:, None], 0, 255).round().astype(np.uint8)
 
 
-def render(
-    shape: str,
+def render(shape: str, angles_deg, *, variant: int = 0, **options):
+    """Render hand-made `shape` (one of SHAPES), CAD variant `variant` in [0, NUM_VARIANTS), at (azimuth,
+    elevation, in-plane) degrees -> (image uint8 (size, size, 3) RGB, mask bool); options as `render_mesh`."""
+    return render_mesh(mesh(shape, variant), angles_deg, **options)
+
+
+def render_mesh(
+    shape_mesh: Mesh,
     angles_deg,
     *,
     size: int = 128,
@@ -505,16 +520,15 @@ def render(
     center=None,
     background=None,
     distance: float = 5.0,
-    variant: int = 0,
 ):
-    """Render `shape` at (azimuth, elevation, in-plane) degrees -> (image uint8 (size, size, 3) RGB, mask bool).
+    """Render a mesh (`mesh`, `assemble`) at (azimuth, elevation, in-plane) degrees -> (image uint8 (size, size, 3)
+    RGB, mask bool).
 
     scale: the bounding sphere projects to a radius of scale·FILL_FRACTION·size pixels.
     center: principal point (x, y) in pixels, where the object's origin lands; default the image centre
     ((size − 1)/2, (size − 1)/2). background: (size, size, 3) uint8 RGB (copied) or None for black.
-    distance: camera distance d in bounding radii (> 1). variant: CAD variant in [0, NUM_VARIANTS).
+    distance: camera distance d in bounding radii (> 1).
     """
-    shape_mesh = mesh(shape, variant)
     if center is None:
         center = ((size - 1) / 2.0, (size - 1) / 2.0)
     if background is None:

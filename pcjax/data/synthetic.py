@@ -9,7 +9,6 @@ training, for class-agnostic evaluation); the other classes are split train/val 
 on (seed, k), so a dataset is reproducible byte for byte from its seed.
 """
 
-import argparse
 import math
 import os
 import sys
@@ -17,8 +16,9 @@ import sys
 import cv2
 import numpy as np
 
+from pcjax.cli import OneLineParser, int_at_least
 from pcjax.data import table as tables
-from pcjax.data.render import FILL_FRACTION, MIRROR_SYMMETRIC, NUM_VARIANTS, SHAPES, mask_box, render
+from pcjax.data.render import FILL_FRACTION, MIRROR_SYMMETRIC, NUM_VARIANTS, SHAPES, mask_box, mesh, render, render_mesh
 from pcjax.files import atomic_folder
 from pcjax.runlog import Progress
 
@@ -80,13 +80,11 @@ def sample_inplane(rng) -> float:
     return float(np.clip(rng.normal(0.0, SMALL_INPLANE_STD_DEG), -45.0, 45.0))
 
 
-def sample_scene(rng, size: int = 128):
-    """Random scene -> dict shape, variant, angles (3,) degrees, distance, scale, center (x, y) pixels.
+def sample_pose(rng, size: int = 128) -> dict:
+    """Random pose and framing -> dict angles (3,) degrees, distance, scale, center (x, y) pixels.
 
     The object's bounding sphere lies at least one pixel inside the (size, size) image: never truncated.
     """
-    shape = SHAPES[int(rng.integers(len(SHAPES)))]
-    variant = int(rng.integers(NUM_VARIANTS))
     azimuth = float(rng.uniform(0.0, 360.0)) % 360.0
     elevation = float(rng.uniform(*ELEVATION_RANGE_DEG))
     angles = np.round(np.array([azimuth, elevation, sample_inplane(rng)]), _DECIMALS)
@@ -96,35 +94,35 @@ def sample_scene(rng, size: int = 128):
     scale = float(rng.uniform(*SCALE_RANGE))
     radius = scale * FILL_FRACTION * size
     center = tuple(rng.uniform(radius + 1.0, size - 2.0 - radius, size=2).tolist())
-    return {
-        "shape": shape,
-        "variant": variant,
-        "angles": angles,
-        "distance": distance,
-        "scale": scale,
-        "center": center,
-    }
+    return {"angles": angles, "distance": distance, "scale": scale, "center": center}
 
 
-def render_sample(seed: int, index: int, size: int = 128):
-    """Image `index` of the dataset of `seed` -> (image uint8 RGB (size, size, 3), box (4,) ints, scene dict)."""
+def sample_scene(rng, size: int = 128):
+    """Random scene of a hand-made shape -> dict shape, variant, mesh and `sample_pose`'s keys."""
+    shape = SHAPES[int(rng.integers(len(SHAPES)))]
+    variant = int(rng.integers(NUM_VARIANTS))
+    return {"shape": shape, "variant": variant, "mesh": mesh(shape, variant), **sample_pose(rng, size)}
+
+
+def render_sample(seed: int, index: int, size: int = 128, sample=sample_scene):
+    """Image `index` of the dataset of `seed` -> (image uint8 RGB (size, size, 3), box (4,) ints, scene dict).
+    sample: callable(rng, size) -> scene (`sample_scene`, or pcjax.data.procedural's)."""
     rng = np.random.default_rng([seed, index])
-    scene = sample_scene(rng, size)
+    scene = sample(rng, size)
     image, mask = render_scene(scene, random_background(rng, size))
     return image, mask_box(mask), scene
 
 
 def render_scene(scene: dict, background):
     """A scene of `sample_scene` on a (S, S, 3) uint8 background -> (image uint8 RGB, mask bool)."""
-    return render(
-        scene["shape"],
+    return render_mesh(
+        scene["mesh"],
         scene["angles"],
         size=background.shape[0],
         scale=scene["scale"],
         center=scene["center"],
         background=background,
         distance=scene["distance"],
-        variant=scene["variant"],
     )
 
 
@@ -154,35 +152,38 @@ def _prepare_target(out_dir: str, overwrite: bool) -> None:
         raise FileExistsError(f"{out_dir}: folder exists and is not empty (pass overwrite=True / --overwrite)")
 
 
-def build_dataset(
-    out_dir, *, images: int, seed: int, size: int = 128, val_fraction: float = 0.2, overwrite=False, progress=None
-):
-    """Render `images` images into out_dir -> path of out_dir/annotations.csv.
-
-    Written into a temp folder beside out_dir (images first, the CSV last) and renamed into place, so out_dir is
-    either absent/unchanged or complete. An existing non-empty out_dir raises FileExistsError unless `overwrite`.
-    progress: optional callable(done, total) called after every image.
-    """
+def check_build_arguments(images: int, size: int, val_fraction: float = 0.0) -> None:
+    """ValueError naming the argument when a rendered dataset cannot be built with these."""
     if images < 1:
         raise ValueError(f"images must be >= 1, got {images}")
     if size < MIN_SIZE:
         raise ValueError(f"size must be >= {MIN_SIZE} pixels, got {size}")
     if not 0.0 <= val_fraction <= 1.0:
         raise ValueError(f"val_fraction must be in [0, 1], got {val_fraction}")
+
+
+def write_dataset(out_dir, *, images: int, seed: int, size: int, source: str, sample, split, overwrite, progress):
+    """Render `images` images into out_dir -> path of out_dir/annotations.csv.
+
+    sample: callable(rng, size) -> scene (shape = class name, variant = instance, mesh and `sample_pose`'s keys);
+    split: callable(index, scene) -> "train" | "val". Written into a temp folder beside out_dir (images first, the
+    CSV last) and renamed into place, so out_dir is either absent/unchanged or complete. An existing non-empty
+    out_dir raises FileExistsError unless `overwrite`. progress: optional callable(done, total) after every image.
+    """
     out_dir = os.path.abspath(os.fspath(out_dir))
     _prepare_target(out_dir, overwrite)
     with atomic_folder(out_dir) as temp_dir:
         os.mkdir(os.path.join(temp_dir, "images"))
         columns = {column: [] for column in tables.COLUMNS}
         for index in range(images):
-            image, box, scene = render_sample(seed, index, size)
+            image, box, scene = render_sample(seed, index, size, sample)
             im_name = f"{index:06d}"
             im_path = f"images/{im_name}.jpg"
             with open(os.path.join(temp_dir, im_path), "wb") as handle:
                 handle.write(_encode_jpeg(image))
             row = tables.table_row(
-                source=SOURCE,
-                set="val" if _is_val(seed, index, scene["shape"], val_fraction) else "train",
+                source=source,
+                set=split(index, scene),
                 cls_name=scene["shape"],
                 im_name=im_name,
                 object=1,
@@ -205,11 +206,45 @@ def build_dataset(
     return os.path.join(out_dir, "annotations.csv")
 
 
+def build_dataset(
+    out_dir, *, images: int, seed: int, size: int = 128, val_fraction: float = 0.2, overwrite=False, progress=None
+):
+    """Render `images` images of the hand-made shapes into out_dir -> path of out_dir/annotations.csv.
+
+    Rows of UNSEEN_CLASSES are all val; the others are val with probability `val_fraction`. See `write_dataset`.
+    """
+    check_build_arguments(images, size, val_fraction)
+
+    def split(index, scene):
+        return "val" if _is_val(seed, index, scene["shape"], val_fraction) else "train"
+
+    return write_dataset(
+        out_dir,
+        images=images,
+        seed=seed,
+        size=size,
+        source=SOURCE,
+        sample=sample_scene,
+        split=split,
+        overwrite=overwrite,
+        progress=progress,
+    )
+
+
+DEFAULT_SEED = 0
+DEFAULT_SIZE = 128
+
+
+def build_default(out_dir, *, images: int, progress=None):
+    """The built-in hand-made set as train.py renders it (seed DEFAULT_SEED, DEFAULT_SIZE px) -> table path."""
+    return build_dataset(out_dir, images=images, seed=DEFAULT_SEED, size=DEFAULT_SIZE, progress=progress)
+
+
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m pcjax.data.synthetic", description=__doc__.split("\n\n")[0])
+    parser = OneLineParser(prog="python -m pcjax.data.synthetic", description=__doc__.split("\n\n")[0])
     parser.add_argument("out", help="output folder (created; must be absent or empty unless --overwrite)")
-    parser.add_argument("--images", type=int, required=True, help="number of images")
-    parser.add_argument("--seed", type=int, required=True, help="random seed (same seed, same bytes)")
+    parser.add_argument("--images", type=int_at_least(1), required=True, help="number of images")
+    parser.add_argument("--seed", type=int_at_least(0), required=True, help="random seed (same seed, same bytes)")
     parser.add_argument("--size", type=int, default=128, help="image side in pixels (default 128)")
     parser.add_argument("--val-fraction", type=float, default=0.2, help="val share of the seen classes (default 0.2)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
