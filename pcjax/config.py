@@ -44,7 +44,9 @@ class TrainConfig:
         None, "pascal3d | objectnet3d | synthetic | path of an annotation table (CSV)", trajectory=True
     )
     data_root: str | None = _option(None, "dataset folder; table image paths are relative to it")
-    synthetic_images: int = _option(4000, "images to render when building --dataset synthetic", check=_at_least(1))
+    synthetic_images: int = _option(
+        4000, "images to render when building a built-in dataset (synthetic, procedural)", check=_at_least(1)
+    )
     arch: str = _option("resnet50", "encoder architecture", choices=ARCHS, trajectory=True)
     init: str | None = _option(
         None, "weights file from `python -m convert` (encoder, optionally head); default random", trajectory=True
@@ -153,8 +155,9 @@ RECIPES = {
     # lr / 10 for the last 5 of 18 epochs; about 9 minutes on 2 CPU cores (docs/demo.md has the trials behind it).
     "demo": dataclasses.replace(
         PAPER,
-        dataset="synthetic",
-        data_root=os.path.join("data", "synthetic"),
+        dataset="procedural",
+        data_root=os.path.join("data", "procedural"),
+        synthetic_images=6000,
         arch="resnet18",
         epochs=18,
         lr=1e-3,

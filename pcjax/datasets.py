@@ -36,6 +36,8 @@ class Dataset:
     class_groups: callable(table) -> {group name: classes} whose class means evaluate.py reports beside the mean
         over all classes (ObjectNet3D: novel, base, all).
     builder: "module:function" building the table from the raw download, or None.
+    render: "module:function" rendering the whole dataset into --data-root when its table is absent (the built-in
+        synthetic sets): f(root, *, images, progress) -> table path; or None.
     """
 
     name: str
@@ -47,6 +49,7 @@ class Dataset:
     test_rows: Callable | None = None
     class_groups: Callable = lambda table: {}
     builder: str | None = None
+    render: str | None = None
     test_only_reason: str = ""
 
 
@@ -82,6 +85,34 @@ def _synthetic_groups(table) -> dict:
     rows = tables.select(table, split="val")
     unseen = np.isin(rows["cls_name"], synthetic.UNSEEN_CLASSES)
     return {"seen": tables.rows_take(rows, np.flatnonzero(~unseen)), "unseen": tables.rows_take(rows, unseen)}
+
+
+def _procedural_train(table, *, shot=None, seed=0):
+    from pcjax.data import procedural
+
+    novel = [c for c in np.unique(table["cls_name"]).tolist() if procedural.is_novel(c)]
+    return tables.select(table, split="train", exclude=novel, shot=shot, seed=seed)
+
+
+def _procedural_class_groups(table) -> dict:
+    from pcjax.data import procedural
+
+    present = np.unique(table["cls_name"]).tolist()
+    return {
+        "base": [c for c in present if not procedural.is_novel(c)],
+        "novel": [c for c in present if procedural.is_novel(c)],
+    }
+
+
+def _procedural_groups(table) -> dict:
+    from pcjax.data import procedural
+
+    rows = tables.select(table, split="val")
+    novel = np.array([procedural.is_novel(c) for c in rows["cls_name"].tolist()], dtype=bool)
+    return {
+        "base": tables.rows_take(rows, np.flatnonzero(~novel)),
+        "novel": tables.rows_take(rows, np.flatnonzero(novel)),
+    }
 
 
 DATASETS = {
@@ -120,10 +151,31 @@ DATASETS = {
             train_rows=_synthetic_train,
             eval_groups=_synthetic_groups,
             class_groups=_synthetic_class_groups,
+            render="pcjax.data.synthetic:build_default",
+        ),
+        Dataset(
+            "procedural",
+            "annotations.csv",
+            train_rows=_procedural_train,
+            eval_groups=_procedural_groups,
+            class_groups=_procedural_class_groups,
+            render="pcjax.data.procedural:build_default",
         ),
     )
 }
 TABLE = Dataset("table", "")  # any annotation table given by its path
+
+
+def _function(path: str):
+    module, function = path.split(":")
+    return getattr(importlib.import_module(module), function)
+
+
+def renderer_of(entry: Dataset):
+    """The function rendering `entry` into a folder: f(root, *, images, progress) -> table path."""
+    if entry.render is None:
+        raise ValueError(f"{entry.name} is not rendered: build its table with python -m pcjax.data.build")
+    return _function(entry.render)
 
 
 def builder_of(entry: Dataset):
@@ -131,8 +183,7 @@ def builder_of(entry: Dataset):
     report)."""
     if entry.builder is None:
         raise ValueError(f"{entry.name} has no builder")
-    module, function = entry.builder.split(":")
-    return getattr(importlib.import_module(module), function)
+    return _function(entry.builder)
 
 
 def resolve(dataset: str, data_root: str | None):

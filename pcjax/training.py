@@ -26,10 +26,6 @@ from pcjax.config import TrainConfig
 from pcjax.files import atomic_write_json
 from pcjax.runlog import Progress, RunLog, format_duration, read_jsonl
 
-SYNTHETIC_SEED = 0
-SYNTHETIC_SIZE = 128
-
-
 # What a run writes into its folder (and --overwrite deletes): files, the checkpoints folder, evaluate.py's reports
 RUN_OUTPUTS = ("train.log", "metrics.jsonl", "weights.safetensors", "curves.png", "eval.json", "eval.png")
 RUN_FOLDERS = ("checkpoints",)
@@ -138,17 +134,16 @@ def _run_entries(out: str) -> list:
 # -------------------------------------------------------------------------------------------------- setup
 
 
-def ensure_synthetic(table_path: str, root: str, images: int, log: RunLog) -> None:
-    """Render the synthetic dataset into `root` when its table is absent (every process may try; one wins)."""
+def ensure_rendered(entry, table_path: str, root: str, images: int, log: RunLog) -> None:
+    """Render a built-in dataset (`entry.render`) into `root` when its table is absent (every process may try; one
+    wins)."""
     if os.path.isfile(table_path):
         return
-    from pcjax.data import synthetic
-
-    log.info(f"building the synthetic dataset: {images} images into {root} (seed {SYNTHETIC_SEED})")
+    log.info(f"building the {entry.name} dataset: {images} images into {root}")
     start = time.perf_counter()
     try:
         progress = Progress(images, label="rendering", enabled=log.enabled)
-        synthetic.build_dataset(root, images=images, seed=SYNTHETIC_SEED, size=SYNTHETIC_SIZE, progress=progress)
+        datasets.renderer_of(entry)(root, images=images, progress=progress)
     except FileExistsError:
         if not os.path.isfile(table_path):
             raise
@@ -237,8 +232,8 @@ def _read_rows(config: TrainConfig, log: RunLog):
     from pcjax.data import table as tables
 
     entry, table_path, root = datasets.resolve(config.dataset, config.data_root)
-    if entry.name == "synthetic":
-        ensure_synthetic(table_path, root, config.synthetic_images, log)
+    if entry.render is not None:
+        ensure_rendered(entry, table_path, root, config.synthetic_images, log)
     table = tables.read_table(table_path, root=root)
     unusable = {reason: n for reason, n in tables.select_with_counts(table, split="all")[1].items() if n}
     if unusable:

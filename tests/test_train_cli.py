@@ -15,7 +15,7 @@ import jax
 import numpy as np
 import pytest
 
-from pcjax import checkpoint, evaluation, model, training
+from pcjax import checkpoint, datasets, evaluation, model, training
 from pcjax.data import synthetic
 from pcjax.runlog import RunLog
 from tests.support.cli_runs import REPO, launch, records, subprocess_env
@@ -279,7 +279,7 @@ def test_chance_level_is_the_volume_of_a_30_degree_ball_in_so3():
 def test_missing_synthetic_set_is_built(tmp_path):
     root = tmp_path / "built"
     log = RunLog(str(tmp_path / "run"), enabled=False)
-    training.ensure_synthetic(str(root / "annotations.csv"), str(root), 12, log)
+    training.ensure_rendered(datasets.DATASETS["synthetic"], str(root / "annotations.csv"), str(root), 12, log)
     assert (root / "annotations.csv").exists() and len(os.listdir(root / "images")) == 12
 
 
