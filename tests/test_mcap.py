@@ -9,6 +9,7 @@ import jax
 import numpy as np
 import pytest
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
 from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
 from mcap.reader import make_reader
@@ -160,6 +161,9 @@ def expected_image(k: int, kind: str) -> np.ndarray:
     return known_image(k)[..., :1].repeat(3, -1) if kind == "mono8" else known_image(k)
 
 
+OFFICIAL_PROTOBUF = {m.DESCRIPTOR.full_name: m for m in (CompressedImage, ImageAnnotations, FrameTransforms)}
+
+
 def read_output(path):
     """(messages {topic: [(schema name, message, decoded)]}, metadata {name: dict}, summary) via the official
     readers."""
@@ -170,8 +174,9 @@ def read_output(path):
         for schema, channel, message in reader.iter_messages(log_time_order=True):
             if channel.message_encoding == "json":
                 decoded = json.loads(message.data)
-            else:
-                decoded = CompressedImage.FromString(message.data)
+            else:  # the official Foxglove classes: a message that does not fit its schema fails here
+                assert channel.message_encoding == "protobuf" and schema.encoding == "protobuf"
+                decoded = OFFICIAL_PROTOBUF[schema.name].FromString(message.data)
             messages.setdefault(channel.topic, []).append((schema.name, message, decoded))
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}
     return messages, metadata, summary
@@ -183,8 +188,18 @@ def run(weights, source, out, **kwargs):
     return pcjax_mcap.annotate_recording(params, state, str(source), str(out), image_size=32, batch_size=4, **kwargs)
 
 
+def optical_rotation_scipy(angles_deg) -> np.ndarray:
+    """(3, 3) rotation of an object in the camera's optical frame, built with scipy alone: a half turn about x (the
+    viewer frame, y up and z towards the viewer, to the optical one, y down and z forward) after
+    R = Rz(i)·Rx(e − 90°)·Rz(−a) (scipy's intrinsic "ZXZ" composes left to right)."""
+    a, e, i = angles_deg
+    viewer = Rotation.from_euler("ZXZ", [i, e - 90, -a], degrees=True)
+    return (Rotation.from_euler("x", 180, degrees=True) * viewer).as_matrix()
+
+
 def assert_angles_of(weights, viewpoints, image, boxes=None):
-    """The output objects hold predict_objects' angles, confidences and a quaternion of the same rotation."""
+    """The output objects hold predict_objects' angles, confidences and the quaternion of their rotation in the
+    optical frame."""
     _, params, state = weights
     want = inference.predict_objects(params, state, image, boxes, image_size=32)
     objects = viewpoints["objects"]
@@ -201,7 +216,8 @@ def assert_angles_of(weights, viewpoints, image, boxes=None):
             box[3] - box[1],
         ]
         quaternion = [o["orientation"][k] for k in "xyzw"]
-        rotation = np.asarray(euler_to_matrix([o[name] for name in ANGLES]))
+        assert quaternion[3] >= 0
+        rotation = optical_rotation_scipy([o[name] for name in ANGLES])
         np.testing.assert_allclose(Rotation.from_quat(quaternion).as_matrix(), rotation, atol=1e-5)
 
 
@@ -214,27 +230,38 @@ def test_each_encoding_gives_the_predictions_of_its_frames(weights, tmp_path, ki
         write_foxglove_json(source, frames)
     else:
         write_ros2(source, frames, kind)
-    report = run(weights, source, out, metadata={"pcjax.command": {"argv": "test"}})
+    with_jpeg = kind in ("foxglove-protobuf", "rgb8")  # the annotated JPEGs are optional (off by default)
+    report = run(weights, source, out, metadata={"pcjax.command": {"argv": "test"}}, annotated_images=with_jpeg)
     assert (report.frames, report.objects, report.exit_code) == (frames, frames, pcjax_mcap.EXIT_OK)
     messages, metadata, summary = read_output(out)
-    viewpoints, annotated = messages[pcjax_mcap.VIEWPOINTS_TOPIC], messages[pcjax_mcap.annotated_topic(IMAGE_TOPIC)]
-    assert len(viewpoints) == len(annotated) == frames
-    assert {s.name for s in summary.schemas.values()} == {"pcjax.ObjectViewpoints", "foxglove.CompressedImage"}
-    assert summary.statistics.message_count == 2 * frames and summary.chunk_indexes
+    viewpoints = messages[pcjax_mcap.VIEWPOINTS_TOPIC]
+    annotations = messages[pcjax_mcap.annotations_topic(IMAGE_TOPIC)]
+    assert len(viewpoints) == len(annotations) == frames
+    schemas = {"pcjax.ObjectViewpoints", "foxglove.ImageAnnotations", *(["foxglove.CompressedImage"] * with_jpeg)}
+    assert {s.name for s in summary.schemas.values()} == schemas
+    assert summary.statistics.message_count == (2 + with_jpeg) * frames and summary.chunk_indexes
     assert set(metadata) == {"pcjax.command", "pcjax.run", "pcjax.skipped"}
     assert metadata["pcjax.skipped"] == {"total": "0"} and metadata["pcjax.run"]["frames"] == str(frames)
-    for k, ((schema, message, decoded), (_, image_message, image)) in enumerate(
-        zip(viewpoints, annotated, strict=True)
+    assert metadata["pcjax.run"]["exit_code"] == "0" and metadata["pcjax.run"]["interrupted"] == "false"
+    for k, ((schema, message, decoded), (_, annotation_message, annotation)) in enumerate(
+        zip(viewpoints, annotations, strict=True)
     ):
+        t = {"sec": stamp(k) // 10**9, "nsec": stamp(k) % 10**9}
         assert schema == "pcjax.ObjectViewpoints"
-        assert message.log_time == image_message.log_time == stamp(k)
-        assert message.publish_time == stamp(k) - 1000
-        assert decoded["log_time"] == {"sec": stamp(k) // 10**9, "nsec": stamp(k) % 10**9}
-        assert decoded["timestamp"] == decoded["log_time"] and decoded["frame_id"] == "camera"
+        assert message.log_time == annotation_message.log_time == stamp(k)
+        assert message.publish_time == annotation_message.publish_time == stamp(k) - 1000
+        assert decoded["log_time"] == decoded["timestamp"] == t and decoded["frame_id"] == "camera"
+        assert decoded["header"] == {"stamp": t, "frame_id": "camera"}
         assert decoded["topic"] == IMAGE_TOPIC
-        assert image.format == "jpeg" and image.timestamp.ToNanoseconds() == stamp(k)
-        assert cv2.imdecode(np.frombuffer(image.data, np.uint8), cv2.IMREAD_COLOR).shape == (48, 64, 3)
+        assert annotation.timestamp.ToNanoseconds() == stamp(k)
         assert_angles_of(weights, decoded, expected_image(k, kind))
+    if with_jpeg:
+        for k, (_, image_message, image) in enumerate(messages[pcjax_mcap.annotated_topic(IMAGE_TOPIC)]):
+            assert image_message.log_time == stamp(k)
+            assert image.format == "jpeg" and image.timestamp.ToNanoseconds() == stamp(k)
+            assert cv2.imdecode(np.frombuffer(image.data, np.uint8), cv2.IMREAD_COLOR).shape == (48, 64, 3)
+    else:
+        assert pcjax_mcap.annotated_topic(IMAGE_TOPIC) not in {c.topic for c in summary.channels.values()}
 
 
 # Boxes per frame (x, y, width, height), when (ms after the frame) they are logged, and their stamp: "exact" (the
@@ -321,40 +348,77 @@ def _xywh_box(x, y, w, h):
     return [x, y, x + w, y + h]
 
 
+def chunked_recording(path, frames: int):
+    """A foxglove.CompressedImage recording of `frames` frames in 5 or more chunks -> its chunk indexes, file order."""
+    write_foxglove_protobuf(path, image_messages(frames), chunk_size=8000)
+    with open(path, "rb") as f:
+        chunks = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    assert len(chunks) >= 5
+    return chunks
+
+
+def zero_bytes_inside(data: bytearray, chunk, count: int = 64) -> None:
+    middle = chunk.chunk_start_offset + chunk.chunk_length // 2
+    data[middle : middle + count] = bytes(count)
+
+
 @pytest.mark.parametrize(
     ("damage", "message"),
-    [("cut", "the recording ends inside a record at byte"), ("corrupt", "the recording is corrupt near byte")],
+    [("cut", "the recording ends inside a record at byte"), ("corrupt", "the recording is corrupt at byte")],
 )
-def test_a_recording_cut_or_corrupt_inside_a_chunk_keeps_the_frames_before_it(
+def test_a_recording_without_summary_cut_or_corrupt_keeps_the_frames_before_it(
     weights, tmp_path, capsys, damage, message
 ):
     whole, source, out = tmp_path / "whole.mcap", tmp_path / "damaged.mcap", tmp_path / "out.mcap"
-    write_foxglove_protobuf(whole, image_messages(24), chunk_size=8000)
-    with open(whole, "rb") as f:
-        chunks = make_reader(f).get_summary().chunk_indexes
-    assert len(chunks) >= 4
-    cut_chunk = chunks[len(chunks) // 2]
+    chunks = chunked_recording(whole, 24)
+    bad = chunks[len(chunks) // 2]
     data = bytearray(whole.read_bytes())
-    middle = cut_chunk.chunk_start_offset + cut_chunk.chunk_length // 2
     if damage == "cut":
-        source.write_bytes(data[:middle])
-    else:  # the index is intact, the chunk's compressed bytes are not
-        data[middle : middle + 64] = bytes(64)
-        source.write_bytes(data)
+        data = data[: bad.chunk_start_offset + bad.chunk_length // 2]
+    else:  # a corrupt chunk, and no summary (cut after the last chunk): nothing after the bad chunk can be trusted
+        zero_bytes_inside(data, bad)
+        data = data[: chunks[-1].chunk_start_offset + chunks[-1].chunk_length]
+    source.write_bytes(data)
     status = mcap_main(["--weights", weights[0], "--mcap", str(source), "--image-topic", IMAGE_TOPIC,
-                           "--out", str(out), "--batch-size", "4"])  # fmt: skip
+                        "--out", str(out), "--batch-size", "4"])  # fmt: skip
     assert status == pcjax_mcap.EXIT_CUT
     stderr = capsys.readouterr().err
     assert f"input cut: {message}" in stderr
     assert f"the last message read was {IMAGE_TOPIC} message" in stderr and "foxglove.CompressedImage" in stderr
     messages, metadata, summary = read_output(out)  # a finished, indexed file
-    before = [t for t in (stamp(k) for k in range(24)) if t < cut_chunk.message_start_time]
+    before = [t for t in (stamp(k) for k in range(24)) if t < bad.message_start_time]
     assert [m.log_time for _, m, _ in messages[pcjax_mcap.VIEWPOINTS_TOPIC]] == before
     assert summary.statistics.message_count == 2 * len(before)
     assert metadata["pcjax.run"]["cut"].startswith(message)
     assert metadata["pcjax.run"]["exit_code"] == str(pcjax_mcap.EXIT_CUT)
     assert json.loads(metadata["pcjax.weights"]["image_size"]) == 32 and metadata["pcjax.weights"]["arch"] == "resnet18"
     assert "--image-topic /camera/image" in metadata["pcjax.command"]["argv"]
+
+
+def test_a_corrupt_chunk_of_an_indexed_recording_is_skipped_and_the_rest_kept(weights, tmp_path, capsys):
+    whole, source, out = tmp_path / "whole.mcap", tmp_path / "damaged.mcap", tmp_path / "out.mcap"
+    chunks = chunked_recording(whole, 40)
+    bad = chunks[2]  # the third of five or more; the summary and the other chunks are intact
+    data = bytearray(whole.read_bytes())
+    zero_bytes_inside(data, bad)
+    source.write_bytes(data)
+    status = mcap_main(["--weights", weights[0], "--mcap", str(source), "--image-topic", IMAGE_TOPIC,
+                        "--out", str(out), "--batch-size", "4"])  # fmt: skip
+    assert status == pcjax_mcap.EXIT_SKIPPED
+    lost = [stamp(k) for k in range(40) if bad.message_start_time <= stamp(k) <= bad.message_end_time]
+    kept = [stamp(k) for k in range(40) if stamp(k) not in lost]
+    assert lost and kept[-1] == stamp(39)  # frames after the bad chunk are there
+    stderr = capsys.readouterr().err
+    assert f"skipped: chunk 3 of {len(chunks)} (bytes {bad.chunk_start_offset} to " in stderr
+    assert f"{len(lost)} messages of the requested topics) is corrupt" in stderr
+    assert f"the skipped chunks held {len(lost)} messages of the requested topics" in stderr
+    assert "Traceback" not in stderr
+    messages, metadata, _ = read_output(out)
+    assert [m.log_time for _, m, _ in messages[pcjax_mcap.VIEWPOINTS_TOPIC]] == kept
+    assert metadata["pcjax.run"]["chunks_skipped"] == "1" and metadata["pcjax.run"]["cut"] == ""
+    assert metadata["pcjax.run"]["exit_code"] == str(pcjax_mcap.EXIT_SKIPPED)
+    assert metadata["pcjax.skipped"]["corrupt chunk"] == "1"
+    assert metadata["pcjax.skipped"]["corrupt chunk (first)"].startswith("chunk 3 of")
 
 
 def test_bad_messages_are_skipped_named_and_counted(weights, tmp_path, capsys):

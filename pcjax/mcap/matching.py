@@ -12,7 +12,7 @@ from collections.abc import Iterable, Iterator
 import numpy as np
 
 from pcjax.inference import check_boxes
-from pcjax.mcap.messages import Detections, FrameMessage
+from pcjax.mcap.messages import Calibration, Detections, FrameMessage
 
 BOX_DELAY_MS = 1000.0  # how long (log time) after a frame its boxes may still arrive
 
@@ -73,6 +73,30 @@ class BoxMatcher:
         kept = [d for d in self.detections if not flush and d.position.log_time >= horizon]
         self.unmatched += len(self.detections) - len(kept)
         self.detections = kept
+
+
+class CalibrationTrack:
+    """Calibration messages kept for the frames they apply to. A frame's calibration is the one of its frame_id (or
+    with an empty frame_id) whose stamp equals the frame's, else the latest such logged at or before the frame; None
+    if there is none. Per frame_id, those logged within horizon_ns of the latest message read, and the one before
+    them, are kept."""
+
+    def __init__(self, horizon_ns: int):
+        self.horizon_ns = horizon_ns
+        self.kept: dict[str, deque] = {}  # frame_id -> calibrations in log-time order
+
+    def add(self, calibration: Calibration, now: int) -> None:
+        kept = self.kept.setdefault(calibration.frame_id, deque())
+        kept.append(calibration)
+        while len(kept) > 1 and kept[1].position.log_time < now - self.horizon_ns:
+            kept.popleft()
+
+    def at(self, frame: FrameMessage) -> Calibration | None:
+        mine = [c for frame_id, kept in self.kept.items() if frame_id in ("", frame.frame_id) for c in kept]
+        exact = [c for c in mine if c.stamp == frame.stamp]
+        before = [c for c in mine if c.position.log_time <= frame.position.log_time]
+        found = exact or before
+        return max(found, key=lambda c: c.position.log_time) if found else None
 
 
 def whole_frame(frame: FrameMessage, image: np.ndarray) -> Detections:

@@ -14,6 +14,7 @@ from collections.abc import Callable
 
 import cv2
 import numpy as np
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
 from mcap.well_known import MessageEncoding, SchemaEncoding
@@ -26,7 +27,10 @@ DETECTIONS_SCHEMA_NAME = "pcjax.Detections"
 
 _TIME_SCHEMA = {
     "type": "object",
-    "properties": {"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0}},
+    "properties": {
+        "sec": {"type": "integer", "minimum": 0},
+        "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999},
+    },
     "required": ["sec", "nsec"],
 }
 _ANGLES = ("azimuth", "elevation", "inplane_rotation")
@@ -37,7 +41,17 @@ OBJECT_VIEWPOINTS_SCHEMA = {
     "description": "Predicted 3-D viewpoints of the objects of one image frame (pcjax, PoseContrast).",
     "type": "object",
     "properties": {
-        "timestamp": {**_TIME_SCHEMA, "description": "the frame's header stamp (its log time when it has none)"},
+        "header": {
+            "type": "object",
+            "description": "ROS-style header, so that Plot's 'header stamp' axis works: the source image's stamp "
+            "and frame_id",
+            "properties": {
+                "stamp": {**_TIME_SCHEMA, "description": "the frame's header stamp (its log time when it has none)"},
+                "frame_id": {"type": "string"},
+            },
+            "required": ["stamp", "frame_id"],
+        },
+        "timestamp": {**_TIME_SCHEMA, "description": "the same as header.stamp"},
         "log_time": {**_TIME_SCHEMA, "description": "log time of the source image message"},
         "publish_time": {**_TIME_SCHEMA, "description": "publish time of the source image message"},
         "frame_id": {"type": "string"},
@@ -56,7 +70,9 @@ OBJECT_VIEWPOINTS_SCHEMA = {
                     **{k: {"type": "number", "description": "degrees"} for k in _ANGLES},
                     "orientation": {
                         "type": "object",
-                        "description": "object-to-camera rotation R = Rz(i)·Rx(e − 90°)·Rz(−a) as a unit quaternion",
+                        "description": "the object's rotation in the optical frame of frame_id (+x right, +y down, "
+                        "+z forward), diag(1, -1, -1)·R with R = Rz(i)·Rx(e - 90°)·Rz(-a), as a unit quaternion "
+                        "(w >= 0): it takes object coordinates (x left-right, y back-front, z up) to optical ones",
                         "properties": {k: {"type": "number"} for k in ("x", "y", "z", "w")},
                         "required": ["x", "y", "z", "w"],
                     },
@@ -73,7 +89,7 @@ OBJECT_VIEWPOINTS_SCHEMA = {
             },
         },
     },
-    "required": ["timestamp", "log_time", "publish_time", "frame_id", "topic", "objects"],
+    "required": ["header", "timestamp", "log_time", "publish_time", "frame_id", "topic", "objects"],
 }
 
 DETECTIONS_SCHEMA = {
@@ -131,12 +147,26 @@ class Detections:
 
 
 @dataclasses.dataclass
+class Calibration:
+    """A camera's intrinsics from a calibration message: K (3, 3) (pixels; pixel centres on integers, as ROS and
+    OpenCV put them), the image size it is for, stamp (ns) and frame_id."""
+
+    position: Position
+    stamp: int
+    frame_id: str
+    width: int
+    height: int
+    k: np.ndarray
+
+
+@dataclasses.dataclass
 class Frame:
-    """A decoded image frame with the boxes matched to it."""
+    """A decoded image frame with the boxes matched to it and its camera's calibration (None without one)."""
 
     message: FrameMessage
     image: np.ndarray
     detections: Detections
+    calibration: Calibration | None = None
 
 
 def decode_compressed(data: bytes, image_format: str) -> np.ndarray:
@@ -291,11 +321,58 @@ def boxes_parser(schema_name: str, message_encoding: str):
     return parser
 
 
-class MessageParser:
-    """Parses messages of the image and boxes topics into FrameMessage / Detections; raises MessageError."""
+def intrinsics(k, width: int, height: int) -> np.ndarray:
+    """A calibration's 9 K values (row-major) -> (3, 3) float64; ValueError unless K = [[fx, s, cx], [0, fy, cy],
+    [0, 0, 1]] with fx, fy > 0, all finite, for an image of positive size."""
+    k = np.asarray(list(k), np.float64)
+    if k.shape != (9,) or not np.all(np.isfinite(k)):
+        raise ValueError(f"K must be 9 finite numbers, got {k.tolist()}")
+    k = k.reshape(3, 3)
+    if not (k[0, 0] > 0 and k[1, 1] > 0 and k[1, 0] == k[2, 0] == k[2, 1] == 0 and k[2, 2] == 1):
+        raise ValueError(f"K is not a pinhole camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]]: {k.tolist()}")
+    if width <= 0 or height <= 0:
+        raise ValueError(f"the calibration is for a {width}x{height} image")
+    return k
 
-    def __init__(self, image_topics):
+
+def _foxglove_calibration_protobuf(data, position, message):
+    found = CameraCalibration.FromString(data)
+    stamp = _stamp_or(found.timestamp.ToNanoseconds(), position.log_time)
+    k = intrinsics(found.K, found.width, found.height)
+    return Calibration(position, stamp, found.frame_id, found.width, found.height, k)
+
+
+def _foxglove_calibration_json(data, position, message):
+    found = json.loads(data)
+    if not isinstance(found, dict):
+        raise ValueError("expected a JSON object")
+    stamp = json_time_ns(found["timestamp"], "timestamp") if "timestamp" in found else 0
+    width, height = int(found.get("width", 0)), int(found.get("height", 0))
+    k = intrinsics(found.get("K", []), width, height)
+    return Calibration(position, _stamp_or(stamp, position.log_time), str(found.get("frame_id", "")), width, height, k)
+
+
+def _ros_camera_info(ros, position, message):
+    k = intrinsics(ros.k, ros.width, ros.height)
+    return Calibration(
+        position, _ros_stamp(ros.header, position.log_time), ros.header.frame_id, ros.width, ros.height, k
+    )
+
+
+CALIBRATION_PARSERS = {
+    ("foxglove.CameraCalibration", MessageEncoding.Protobuf): _foxglove_calibration_protobuf,
+    ("foxglove.CameraCalibration", MessageEncoding.JSON): _foxglove_calibration_json,
+    ("sensor_msgs/msg/CameraInfo", MessageEncoding.CDR): _ros_camera_info,
+}
+
+
+class MessageParser:
+    """Parses messages of the image, boxes and calibration topics into FrameMessage / Detections / Calibration;
+    raises MessageError."""
+
+    def __init__(self, image_topics, calibration_topic=None):
         self.image_topics = set(image_topics)
+        self.calibration_topic = calibration_topic
         self.ros = Ros2DecoderFactory()
         self.counts = Counter()
 
@@ -307,6 +384,8 @@ class MessageParser:
         key = (schema_name, channel.message_encoding)
         if channel.topic in self.image_topics:
             parser, kind = IMAGE_PARSERS.get(key), "image"
+        elif channel.topic == self.calibration_topic:
+            parser, kind = CALIBRATION_PARSERS.get(key), "calibration"
         else:
             parser, kind = boxes_parser(*key), "boxes"
         if parser is None:
@@ -328,6 +407,7 @@ class MessageParser:
 
 
 def _supported(kind: str) -> str:
-    if kind == "image":
-        return ", ".join(f"{name} ({encoding})" for name, encoding in IMAGE_PARSERS)
+    if kind in ("image", "calibration"):
+        parsers = IMAGE_PARSERS if kind == "image" else CALIBRATION_PARSERS
+        return ", ".join(f"{name} ({encoding})" for name, encoding in parsers)
     return ", ".join(f"{name} ({encoding})" for name, encoding in BOXES_PARSERS) + ", any JSON as pcjax.Detections"
