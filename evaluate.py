@@ -21,9 +21,12 @@ import argparse
 import math
 import sys
 
+from pcjax.cli import OneLineParser
+from pcjax.cli import image_size as _image_size
+
 
 def parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = OneLineParser(prog="python evaluate.py", description=__doc__.split("\n\n")[0])
     parser.add_argument("--weights", required=True, help="weights file, checkpoint folder or run folder")
     parser.add_argument("--dataset", help="pascal3d | objectnet3d | pix3d | synthetic | TABLE.csv")
     parser.add_argument("--data-root", help="dataset folder (image paths in the table are relative to it)")
@@ -53,15 +56,13 @@ def parse_args(argv=None):
         action="store_true",
         help="leave out objects whose box is not inside their image (counted)",
     )
-    parser.add_argument("--image-size", type=int, help="crop size (default: the training size, else 224)")
+    parser.add_argument("--image-size", type=_image_size, help="crop size (default: the training size, else 224)")
     parser.add_argument("--bs", type=_positive_int, default=64, help="batch size")
     parser.add_argument("--workers", type=_positive_int, default=2, help="image loading threads")
     parser.add_argument("--no-fold", action="store_true", help="keep batch norm apart from the convolutions")
     parser.add_argument("--out", help="output folder (default: see above)")
     parser.add_argument("--paper-tables", help="paper figures JSON (default: the copy shipped with pcjax)")
     args = parser.parse_args(argv)
-    if args.image_size is not None and args.image_size < 32:
-        parser.error(f"--image-size must be >= 32, got {args.image_size}")
     if (args.dataset is None) == (args.images is None):
         parser.error("give either --dataset (evaluate on a dataset) or --images (predict on images)")
     if args.images and args.tsne:

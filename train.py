@@ -29,6 +29,7 @@ import sys
 import time
 
 from pcjax import config as configs
+from pcjax.cli import OneLineParser
 
 
 def _env_int(name):
@@ -36,17 +37,13 @@ def _env_int(name):
     return int(value) if value not in (None, "") else None
 
 
-class OneLineErrors(argparse.ArgumentParser):
-    """An ArgumentParser whose errors are one line (no usage dump), exit status 2."""
-
-    def error(self, message):
-        self.exit(2, f"error: {message} (python train.py --help lists the options)\n")
-
-
 def build_parser() -> argparse.ArgumentParser:
     """Options: one per TrainConfig field (defaults left None: the recipe fills them), plus run control."""
-    parser = OneLineErrors(
-        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__
+    parser = OneLineParser(
+        prog="python train.py",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__,
     )
     add = parser.add_argument
     add("--recipe", choices=sorted(configs.RECIPES), help="start from this preset (default: the paper's recipe)")

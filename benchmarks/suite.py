@@ -15,7 +15,6 @@ the loader and convert benchmarks.
 Timings are only worth reading on a quiet machine: the load average is printed with every figure.
 """
 
-import argparse
 import datetime
 import json
 import os
@@ -283,11 +282,13 @@ def markdown(report: dict) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.split("\n\n")[0])
+    from pcjax.cli import OneLineParser, int_at_least
+
+    parser = OneLineParser(prog="python -m benchmarks", description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="the headline figures only (under 3 minutes warm)")
     parser.add_argument("--json", help="write the full report (every repetition's time) to this file")
     parser.add_argument("--markdown", help="write the Markdown table to this file")
-    parser.add_argument("--reps", type=int, help="timed repetitions per figure (default: 3 quick, 5 full)")
+    parser.add_argument("--reps", type=int_at_least(1), help="timed repetitions per figure (default: 3 quick, 5 full)")
     args = parser.parse_args(argv)
     reps = args.reps or (3 if args.quick else 5)
     report = {"machine": machine(), "quick": args.quick, "reps": reps, "figures": []}

@@ -6,23 +6,17 @@ when it has a head, else a torchvision-style ResNet state_dict). The direction i
 Exit status: 0 done, 1 --verify found a difference above tolerance, 2 the input could not be converted.
 """
 
-import argparse
 import os
 import sys
 import time
 
+from pcjax.cli import OneLineParser, int_at_least
+
 VERIFY_TOLERANCE = 1e-4
 
 
-class _OneLineErrors(argparse.ArgumentParser):
-    """An ArgumentParser whose errors are one line (no usage dump), exit status 2."""
-
-    def error(self, message):
-        self.exit(2, f"error: {message}\n")
-
-
 def _parser():
-    parser = _OneLineErrors(prog="python -m convert", description=__doc__.split("\n\n")[1])
+    parser = OneLineParser(prog="python -m convert", description=__doc__.split("\n\n")[1])
     parser.add_argument("src", help="torch checkpoint (.pth/.pth.tar) or pcjax weights file (.safetensors)")
     parser.add_argument("dst", help="output: .safetensors for a torch SRC, a torch file for a safetensors SRC")
     parser.add_argument(
@@ -36,8 +30,12 @@ def _parser():
         action="store_true",
         help="run torch and pcjax on a random batch (eval mode) and print the max relative difference",
     )
-    parser.add_argument("--verify-batch", type=int, default=2, help="images in the --verify batch (default 2)")
-    parser.add_argument("--verify-size", type=int, default=224, help="image side for --verify (default 224)")
+    parser.add_argument(
+        "--verify-batch", type=int_at_least(1), default=2, help="images in the --verify batch (default 2)"
+    )
+    parser.add_argument(
+        "--verify-size", type=int_at_least(32), default=224, help="image side for --verify (default 224)"
+    )
     return parser
 
 

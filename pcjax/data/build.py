@@ -21,7 +21,6 @@ Pix3D boxes are copied unchanged. This keeps crops identical to the reference's.
 scipy (scipy.io.loadmat) is needed for the MATLAB datasets; it is imported only here.
 """
 
-import argparse
 import json
 import math
 import os
@@ -30,6 +29,7 @@ import sys
 import numpy as np
 
 from pcjax import datasets
+from pcjax.cli import OneLineParser
 from pcjax.data import table as tables
 from pcjax.files import atomic_write_bytes
 from pcjax.runlog import Progress
@@ -496,7 +496,7 @@ def format_report(report: dict) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m pcjax.data.build", description=__doc__.split("\n")[0])
+    parser = OneLineParser(prog="python -m pcjax.data.build", description=__doc__.split("\n")[0])
     buildable = {name: entry for name, entry in datasets.DATASETS.items() if entry.builder}
     parser.add_argument("dataset", choices=sorted(buildable))
     parser.add_argument("raw_root", help="folder of the raw download (im_path values are relative to it)")

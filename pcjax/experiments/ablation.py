@@ -13,7 +13,6 @@ paper's Table 5), OUT/ablation.json, OUT/ablation.png (bars with error bars) and
 validation Acc30 per epoch).
 """
 
-import argparse
 import dataclasses
 import json
 import os
@@ -23,6 +22,7 @@ import time
 import numpy as np
 
 from pcjax import config as configs
+from pcjax.cli import OneLineParser, int_at_least
 
 # variant name -> (TrainConfig changes, the paper's Table 5 row or None)
 VARIANTS = {
@@ -199,12 +199,14 @@ def run_ablation(base: configs.TrainConfig, out: str, seeds: int, say=print) -> 
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m pcjax.experiments.ablation", description=__doc__.split("\n")[0])
+    parser = OneLineParser(prog="python -m pcjax.experiments.ablation", description=__doc__.split("\n")[0])
     parser.add_argument("--out", default=os.path.join("runs", "ablation"), help="ablation folder")
     parser.add_argument("--recipe", default="demo", choices=sorted(configs.RECIPES), help="base recipe")
-    parser.add_argument("--seeds", type=int, help="seeds per variant (default 3; --quick: 1)")
+    parser.add_argument("--seeds", type=int_at_least(1), help="seeds per variant (default 3; --quick: 1)")
     parser.add_argument(
-        "--epochs", type=int, help=f"epochs of every run (default: {EPOCHS} with the demo recipe, else the recipe's)"
+        "--epochs",
+        type=int_at_least(1),
+        help=f"epochs of every run (default: {EPOCHS} with the demo recipe, else the recipe's)",
     )
     parser.add_argument("--quick", action="store_true", help=f"1 seed, {QUICK_EPOCHS} epochs: a check that it runs")
     args = parser.parse_args(argv)
