@@ -473,3 +473,65 @@ def test_command_line_prints_the_counts_and_writes_them_beside_the_table(pix3d_r
     report = json.loads((tmp_path / "strict" / "p.build.json").read_text())
     assert (report["strict"], report["rows"], report["dropped"]["empty_box"]) == (True, 2, 1)
     assert sorted(os.listdir(tmp_path / "strict")) == ["p.build.json", "p.csv"]  # no temporary files left
+
+
+# ------------------------------------------------------------------------------- what goes wrong, via the command
+
+
+def _run_build(*args):
+    """`python -m pcjax.data.build ARGS` as a subprocess: (exit status, stdout, stderr)."""
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-m", "pcjax.data.build", *map(str, args)], capture_output=True, text=True)
+    return done.returncode, done.stdout, done.stderr
+
+
+def _one_line_error(code, err, *fragments):
+    """Exit 1, no traceback, and the last line of stderr (progress lines come before it) the only error line."""
+    lines = err.splitlines()
+    assert code == 1 and "Traceback" not in err and [line for line in lines if "error" in line] == lines[-1:], err
+    assert lines[-1].startswith("error: "), err
+    for fragment in fragments:
+        assert fragment in lines[-1], err
+
+
+@pytest.mark.parametrize(
+    ("change", "fragment"),
+    [
+        ({"cam_position": [float("nan"), 1.0, 1.0]}, "column 'azimuth' is not finite: nan"),
+        ({"inplane_rotation": float("inf")}, "column 'inplane_rotation' is not finite: -inf"),
+        ({"img": "../../etc/passwd"}, "im_path escapes the dataset root: '../../etc/passwd'"),
+    ],
+)
+def test_the_builder_refuses_rows_its_reader_would_refuse_naming_the_entry(pix3d_root, change, fragment):
+    entries = json.loads(pix3d_root.joinpath("pix3d.json").read_text().replace("NaN", "null"))
+    entries[1].update(change)
+    pix3d_root.joinpath("pix3d.json").write_text(json.dumps(entries))
+    code, out, err = _run_build("pix3d", pix3d_root)  # -m: the error class is the builders' (it was a traceback)
+    _one_line_error(code, err, f"pix3d.json: entry 1 ({entries[1]['img']}): {fragment}")
+    assert not (pix3d_root / "Pix3D.csv").exists() and out == ""
+
+
+def test_a_number_finite_only_in_float64_is_refused_by_builder_and_reader_alike(pix3d_root, tmp_path):
+    entries = json.loads(pix3d_root.joinpath("pix3d.json").read_text())
+    entries[2]["bbox"] = [0, 0, 1e39, 60]
+    pix3d_root.joinpath("pix3d.json").write_text(json.dumps(entries))
+    with pytest.raises(build.BuildError, match=r"entry 2 \(img/bed/0002.png\): column 'right' is out of range"):
+        build.build_pix3d(pix3d_root)
+
+
+def test_an_unwritable_out_is_one_line(pix3d_root, tmp_path):
+    (tmp_path / "file").write_text("")
+    code, _, err = _run_build("pix3d", pix3d_root, "--out", tmp_path / "file" / "Pix3D.csv")  # was a traceback
+    _one_line_error(code, err, f"{tmp_path / 'file'}", "cannot write the table")
+
+
+def test_an_out_that_is_the_raw_annotations_is_refused_before_building(pix3d_root, tmp_path):
+    before = pix3d_root.joinpath("pix3d.json").read_bytes()
+    link = tmp_path / "table.csv"
+    link.symlink_to(pix3d_root / "pix3d.json")
+    for out in (pix3d_root / "pix3d.json", link):
+        code, _, err = _run_build("pix3d", pix3d_root, "--out", out)
+        _one_line_error(code, err, f"--out {out} is the input (raw download) {pix3d_root / 'pix3d.json'}")
+    assert pix3d_root.joinpath("pix3d.json").read_bytes() == before

@@ -5,6 +5,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from tests.support.cli_runs import REPO
 
 TRAIN, EVALUATE = str(REPO / "train.py"), str(REPO / "evaluate.py")
@@ -22,6 +24,7 @@ COMMANDS = [
 ]
 
 
+@pytest.mark.slow
 def test_every_command_line_refuses_a_bad_argument_in_one_line(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(REPO)}  # run from an empty folder: whatever a command writes lands there
     running = [

@@ -196,6 +196,19 @@ def test_a_box_outside_its_image_stops_training_at_setup_naming_the_row(dataset,
     assert err.strip().endswith("; --skip-bad leaves such rows out") and err.count("\n") == 1, err
 
 
+def test_a_label_finite_only_in_float64_is_a_bad_row_not_a_divergence(dataset, tmp_path, capsys):
+    def huge_azimuth(table):  # 1e39 is infinite in float32: the loss was NaN at step 1 (exit 3)
+        table["azimuth"][int(np.flatnonzero(table["set"] == "train")[2])] = 1e39
+        return table
+
+    path = _table_with(dataset, tmp_path, huge_azimuth)
+    args = ["--dataset", path, "--data-root", str(dataset), "--arch", "resnet18", "--out", str(tmp_path / "run")]
+    args += ["--image-size", "32", "--bs", "4", "--steps", "1", "--no-eval", "--workers", "0"]
+    assert train["main"](args) == 1
+    err = capsys.readouterr().err
+    assert f"error: {path}: row " in err and "column 'azimuth' is out of range" in err and err.count("\n") == 1, err
+
+
 def test_skip_bad_leaves_the_row_out_and_counts_it(dataset, tmp_path, capsys):
     path = _table_with(dataset, tmp_path, _widen_first_train_box)
     config = TrainConfig(dataset=path, data_root=str(dataset), skip_bad=True, out=str(tmp_path / "run"))

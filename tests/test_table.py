@@ -140,6 +140,9 @@ BAD_CELLS = [
     ({"difficult": "0.5"}, "'difficult' is not an integer"),
     ({"right": "inf"}, "'right' is not finite"),
     ({"azimuth": "-inf"}, "'azimuth' is not finite"),
+    ({"azimuth": "1e39"}, r"'azimuth' is out of range \(beyond float32's ±3.4e38\): '1e39'"),  # inf as float32
+    ({"lower": "-3.5e38"}, "'lower' is out of range"),
+    ({"distance": "inf"}, "'distance' is not finite"),  # an empty distance is unknown, an infinite one wrong
     ({"im_path": "/data/Images/a.jpg"}, "must be relative"),
     ({"im_path": "C:/data/a.jpg"}, "must be relative"),
     ({"im_path": "Images/../../etc/passwd"}, "escapes the dataset root"),

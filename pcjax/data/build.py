@@ -29,7 +29,7 @@ import sys
 import numpy as np
 
 from pcjax import datasets
-from pcjax.cli import OneLineParser
+from pcjax.cli import OneLineParser, check_outputs_apart
 from pcjax.data import table as tables
 from pcjax.files import atomic_write_bytes
 from pcjax.runlog import Progress
@@ -187,18 +187,21 @@ def _questionable_filter(table, dataset: str, strict: bool):
 class _Collector:
     """Accumulates rows and the report of a build, calling progress(images_done, images_total).
 
-    rows: rows collected so far, before strict drops the questionable ones.
+    rows: rows collected so far, before strict drops the questionable ones; where: the text naming each row's
+    source (file and object or entry), for the row checks.
     """
 
     def __init__(self, dataset: str, strict: bool, total_images: int, progress):
         self.columns = {name: [] for name in tables.COLUMNS}
+        self.where = []
         self.report = new_report(dataset, strict)
         self.total_images = total_images
         self.progress = progress
 
-    def add(self, row: dict) -> None:
+    def add(self, row: dict, where: str) -> None:
         for name in tables.COLUMNS:
             self.columns[name].append(row[name])
+        self.where.append(where)
 
     def drop(self, reason: str) -> None:
         self.report["dropped"][reason] += 1
@@ -213,9 +216,15 @@ class _Collector:
             self.progress(self.report["images"], self.total_images)
 
     def result(self):
-        """(table, report) with the QUESTIONABLE rows counted, and dropped when strict."""
+        """(table, report) with the QUESTIONABLE rows counted, and dropped when strict. Every row is checked first
+        with the rules of the table reader (tables.check_rows), so a table written here reads back."""
         report = self.report
-        table, counts = _questionable_filter(tables.from_columns(self.columns), report["dataset"], report["strict"])
+        table = tables.from_columns(self.columns)
+        try:
+            tables.check_rows(table, lambda index: self.where[index])
+        except tables.TableError as error:
+            raise BuildError(str(error)) from None
+        table, counts = _questionable_filter(table, report["dataset"], report["strict"])
         report["dropped" if report["strict"] else "kept_questionable"].update(counts)
         report["rows"] = tables.num_rows(table)
         return table, report
@@ -264,7 +273,7 @@ def _collect_objects(collector, mat_path, *, keep, has_keypoints, cls_name, **fi
             continue
         where = f"{mat_path}: object {index}"
         row_fields = {"cls_name": cls_name(obj), "index": index, "has_keypoints": has_keypoints(obj), **fields}
-        collector.add(_object_row(obj, viewpoint, angles, where, **row_fields))
+        collector.add(_object_row(obj, viewpoint, angles, where, **row_fields), where)
     collector.image_done()
 
 
@@ -463,9 +472,21 @@ def build_pix3d(root, *, strict=False, progress=None):
     for index, entry in enumerate(entries):
         if not isinstance(entry, dict):
             raise BuildError(f"{path}: entry {index} is not an object")
-        collector.add(_pix3d_row(entry, f"{path}: entry {index} ({entry.get('img', '?')})"))
+        where = f"{path}: entry {index} ({entry.get('img', '?')})"
+        collector.add(_pix3d_row(entry, where), where)
         collector.image_done()
     return collector.result()
+
+
+def raw_inputs(dataset: str, root) -> list:
+    """The files of the raw download the builder of `dataset` reads besides its per-image annotations (which
+    no output name can match: .mat files): what the outputs must not overwrite."""
+    if dataset == "pix3d":
+        return [os.path.join(root, "pix3d.json")]
+    if dataset == "objectnet3d":
+        return [os.path.join(root, "Image_sets", f"{subset}.txt") for subset in OBJECTNET3D_SUBSETS]
+    voc = os.path.join(root, "PASCAL", "VOCdevkit", "VOC2012", "ImageSets", "Main")
+    return [os.path.join(voc, f"{cls}_val.txt") for cls in tables.PASCAL3D_CLASSES]
 
 
 def report_path(csv_path) -> str:
@@ -511,12 +532,17 @@ def main(argv=None) -> int:
     entry = buildable[args.dataset]
     out = args.out or os.path.join(args.raw_root, entry.table_file)
     try:
+        inputs = [("(raw download)", path) for path in raw_inputs(args.dataset, args.raw_root)]
+        check_outputs_apart([("--out", out), ("the build report", report_path(out))], inputs)
         progress = Progress(0, label=args.dataset, every_s=2.0)
         table, report = datasets.builder_of(entry)(args.raw_root, strict=args.strict, progress=progress)
         tables.write_table(out, table)
         write_report(report_path(out), report)
-    except (BuildError, tables.TableError) as error:
+    except ValueError as error:  # BuildError, TableError, an output that is an input
         print(f"error: {error}", file=sys.stderr)
+        return 1
+    except OSError as error:  # e.g. a read-only --out folder
+        print(f"error: {error.filename or out}: cannot write the table ({error.strerror or error})", file=sys.stderr)
         return 1
     print(f"wrote {out}: {format_report(report)}; report {report_path(out)}")
     if args.check_images:
@@ -531,4 +557,8 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Under `python -m` this file is __main__, a second copy of the module: run the main of pcjax.data.build,
+    # whose BuildError is the class the builders raise.
+    from pcjax.data import build
+
+    sys.exit(build.main())

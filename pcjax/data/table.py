@@ -20,6 +20,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from pcjax import limits
 from pcjax.files import atomic_write_bytes
 
 COLUMNS = (
@@ -176,23 +177,34 @@ def _numeric_column(texts: list, name: str, path, lines: list):
         )
 
 
-def _first_bad_row(bad) -> int | None:
-    rows = np.flatnonzero(bad)
-    return int(rows[0]) + 1 if len(rows) else None
+def check_rows(table, where, shown=None) -> None:
+    """The rules every row of a table meets, wherever it comes from (`read_table`, the builders of
+    pcjax.data.build): angles and boxes finite in float32 (pcjax.limits.finite_float32: 1e39 is finite only as a
+    float64), a distance finite in float32 or unknown (NaN), im_path relative and inside the dataset root.
 
-
-def _check_table(table, texts: dict, path, lines: list) -> None:
-    """Row-level checks of a parsed table; raises TableError naming the first bad row."""
-
-    def fail(row: int, message: str):
-        raise TableError(f"{_where(path, row, lines[row - 1])}: {message}")
-
+    where(index) -> text naming row `index` (0-based) for the message; shown(column, index) -> how to show a bad
+    cell (default: its value). Raises TableError "WHERE: …" for the first row that breaks a rule.
+    """
+    shown = shown or (lambda name, index: repr(float(table[name][index])))
+    bad = {}  # first bad row of each rule -> message
     for name in FLOAT_COLUMNS:
-        if name not in _OPTIONAL_FLOAT_COLUMNS and (row := _first_bad_row(~np.isfinite(table[name]))):
-            fail(row, f"column {name!r} is not finite: {texts[name][row - 1]!r}")
-    for row, im_path in enumerate(texts["im_path"], start=1):
+        values = table[name]
+        broken = ~limits.finite_float32(values)
+        if name in _OPTIONAL_FLOAT_COLUMNS:
+            broken &= ~np.isnan(values)
+        rows = np.flatnonzero(broken)
+        if len(rows):
+            index = int(rows[0])
+            what = "is not finite" if not np.isfinite(values[index]) else "is out of range (beyond float32's ±3.4e38)"
+            bad.setdefault(index, f"column {name!r} {what}: {shown(name, index)}")
+    first = min(bad, default=num_rows(table))
+    for index, im_path in enumerate(table["im_path"][:first].tolist()):
         if problem := _path_problem(im_path):
-            fail(row, problem)
+            bad.setdefault(index, problem)
+            break
+    if bad:
+        index = min(bad)
+        raise TableError(f"{where(index)}: {bad[index]}")
 
 
 def parse_columns(texts: dict, path="<table>", lines=None):
@@ -208,7 +220,7 @@ def parse_columns(texts: dict, path="<table>", lines=None):
             table[name] = np.array(texts[name], dtype=str) if n else np.zeros(0, dtype="<U1")
         else:
             table[name] = _numeric_column(texts[name], name, path, lines)
-    _check_table(table, texts, path, lines)
+    check_rows(table, lambda index: _where(path, index + 1, lines[index]), lambda name, index: repr(texts[name][index]))
     return table
 
 
@@ -258,8 +270,8 @@ def read_table(path, root=None):
     """Read and validate an annotation CSV -> table.
 
     Checks: UTF-8 text; every column of COLUMNS present once (extra columns, e.g. the reference's pandas
-    index, are ignored); no row longer than the header; finite angles and boxes, integer flags; im_path
-    relative and not escaping the root with "..". Rows the reference's tables hold are accepted even when
+    index, are ignored); no row longer than the header; integer flags; angles and boxes finite in float32, im_path
+    relative and not escaping the root with ".." (`check_rows`). Rows the reference's tables hold are accepted even when
     training cannot use them (empty boxes, angles outside ANGLE_RANGES: see `row_flags`); `select` drops those.
     When `root` is given, it must be an existing folder (image contents are checked separately by
     `validate_images` and `check_images`, which open the files). Raises TableError naming the file and the row
