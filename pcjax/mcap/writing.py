@@ -37,6 +37,7 @@ JPEG_QUALITY = 90
 OPTICAL_FROM_VIEWER = np.diag([1.0, -1.0, -1.0])  # (x right, y up, z to the viewer) -> (x right, y down, z forward)
 BOX_COLOUR = (1.0, 1.0, 0.0, 1.0)  # RGBA in [0, 1], as the annotated JPEG's box
 TEXT_COLOUR, TEXT_BACKGROUND = (1.0, 1.0, 1.0, 1.0), (0.0, 0.0, 0.0, 0.6)
+NO_FILL = (0.0, 0.0, 0.0, 0.0)  # set, not left out: the JSON form of the schema requires fill_color
 
 
 def matrix_to_quaternion(rotations) -> np.ndarray:
@@ -125,6 +126,7 @@ def image_annotations(frame: Frame, angles) -> ImageAnnotations:
         for x, y in ((left, upper), (right, upper), (right, lower), (left, lower)):
             outline.points.add(x=x, y=y)
         outline.outline_color.CopyFrom(_colour(BOX_COLOUR))
+        outline.fill_color.CopyFrom(_colour(NO_FILL))
         centre, ends, depths = axis_endpoints(box, angles[k])
         axes = message.points.add(type=PointsAnnotation.LINE_LIST, thickness=thickness + 1)
         for axis in np.argsort(depths):  # farthest first: nearer axes are drawn over them
@@ -132,6 +134,7 @@ def image_annotations(frame: Frame, angles) -> ImageAnnotations:
             axes.points.add(x=float(ends[axis][0]), y=float(ends[axis][1]))
             axes.outline_colors.append(_colour([c / 255 for c in AXIS_COLOURS[axis]] + [1.0]))
         axes.outline_color.CopyFrom(_colour(BOX_COLOUR))
+        axes.fill_color.CopyFrom(_colour(NO_FILL))
         text = message.texts.add(text=object_label(frame, k, angles[k]), font_size=font_size)
         text.position.x, text.position.y = left, max(upper - 2, font_size)
         text.text_color.CopyFrom(_colour(TEXT_COLOUR))
