@@ -21,7 +21,8 @@ import numpy as np
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from pcjax.data import augment
+from pcjax.data import augment, procedural
+from pcjax.data.render import render_mesh
 from pcjax.data.synthetic import MIRROR_SYMMETRIC, SHAPES, render
 from tests.support.examples import examples
 
@@ -39,7 +40,16 @@ poses = st.tuples(
 ).map(np.array)
 
 
+# Procedural classes (pcjax.data.procedural, all mirror-symmetric), named "class/instance".
+_PROCEDURAL_KEPT, _ = procedural.generate(0, 10)
+PROCEDURAL = tuple(f"{c.name}/{k}" for c, k in zip(_PROCEDURAL_KEPT, (0, 11, 3, 8, 5, 1, 9, 4, 10, 2), strict=True))
+
+
 def _render(shape, angles):
+    if "/" in shape:
+        name, instance = shape.split("/")
+        template = next(c.template for c in _PROCEDURAL_KEPT if c.name == name)
+        return render_mesh(procedural.instance_mesh(template, int(instance)), angles, size=SIZE, scale=SCALE)
     return render(shape, angles, size=SIZE, scale=SCALE)
 
 
@@ -163,3 +173,20 @@ def test_flip_needs_both_azimuth_and_inplane_changes():
         for wrong in (keep_azimuth, keep_inplane):
             metrics = _compare(image, mask, *_render(shape, wrong))
             assert not _matches(metrics), (shape, angles, wrong, metrics)
+
+
+@settings(max_examples=examples(20), deadline=None)
+@given(shape=st.sampled_from(PROCEDURAL), angles=poses, phi=st.sampled_from([-15.0, 15.0]) | st.floats(-180.0, 180.0))
+def test_rotation_rule_holds_on_procedural_classes(shape, angles, phi):
+    image, mask, new_angles = _rotated_view(shape, angles, phi)
+    assert _matches(_compare(image, mask, *_render(shape, new_angles))), (shape, angles, phi)
+    if 10.0 <= abs(phi) <= 170.0:  # the wrong sign (i − φ) is then a different view
+        wrong = angles - [0.0, 0.0, phi]
+        assert not _matches(_compare(image, mask, *_render(shape, wrong))), (shape, angles, phi)
+
+
+@settings(max_examples=examples(20), deadline=None)
+@given(shape=st.sampled_from(PROCEDURAL), angles=poses)
+def test_flip_rule_holds_on_procedural_classes(shape, angles):
+    image, mask, new_angles = _flipped_view(shape, angles)
+    assert _matches(_compare(image, mask, *_render(shape, new_angles))), (shape, angles)

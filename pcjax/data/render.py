@@ -151,11 +151,15 @@ def _polygon_in_plane(polygon, axis: str, position: float):
 
 
 def _newell_normal(points):
-    """(k, 3) planar polygon -> (3,) unnormalised normal, right-handed with the vertex order."""
-    x, y, z = points[:, 0], points[:, 1], points[:, 2]
-    following = np.append(np.arange(1, len(points)), 0)
-    x1, y1, z1 = x[following], y[following], z[following]
-    return np.array([(y * z1 - z * y1).sum(), (z * x1 - x * z1).sum(), (x * y1 - y * x1).sum()])
+    """(k, 3) planar polygon -> (3,) unnormalised normal, right-handed with the vertex order (Newell's method, in
+    Python floats: faster than numpy for a handful of vertices)."""
+    corners = np.asarray(points, dtype=np.float64).tolist()
+    nx = ny = nz = 0.0
+    for (x, y, z), (x1, y1, z1) in zip(corners, corners[1:] + corners[:1], strict=True):
+        nx += y * z1 - z * y1
+        ny += z * x1 - x * z1
+        nz += x * y1 - y * x1
+    return np.array([nx, ny, nz])
 
 
 def loft(polygon_low, polygon_high, axis: str, low: float, high: float, colour):
@@ -373,14 +377,11 @@ def _contains(corners, outward, points, tolerance: float) -> bool:
 def _covered(points, normal, offset: float, others, tolerance: float) -> bool:
     """True when a face of another convex part covers the face polygon `points` (k, 3) of plane (normal, offset):
     lies in the same plane, facing it, and contains it. That part touches the face there and hides it from every
-    camera it faces, so painting it could only rasterise slivers along its edges. others: (part, (G, 3) face
-    normals, (G,) offsets) per other part."""
-    for other, other_normals, other_offsets in others:
-        facing = (other_normals @ normal < tolerance - 1.0) & (np.abs(other_offsets + offset) < tolerance)
-        for g in np.flatnonzero(facing):
-            if _contains(other.vertices[list(other.faces[g])], other_normals[g], points, tolerance):
-                return True
-    return False
+    camera it faces, so painting it could only rasterise slivers along its edges. others: ((G, 3) face normals,
+    (G,) offsets, list of the G faces' (m, 3) corners) of the other parts' faces together."""
+    other_normals, other_offsets, corners = others
+    facing = (other_normals @ normal < tolerance - 1.0) & (np.abs(other_offsets + offset) < tolerance)
+    return any(_contains(corners[g], other_normals[g], points, tolerance) for g in np.flatnonzero(facing))
 
 
 def _variant_stretch(shape: str, variant: int):
@@ -405,9 +406,14 @@ def assemble(parts, *, symmetric: bool, name: str) -> Mesh:
     vertices, faces, normals, centres, colours, ranges = [], [], [], [], [], []
     base = 0
     planes = [(part, *_face_planes(part.vertices, part.faces)) for part in parts]
-    for part, part_normals, part_offsets in planes:
+    all_normals = np.concatenate([normals for _, normals, _ in planes])
+    all_offsets = np.concatenate([offsets for _, _, offsets in planes])
+    all_corners = [part.vertices[list(face)] for part in parts for face in part.faces]
+    owners = np.repeat(np.arange(len(parts)), [len(part.faces) for part in parts])
+    for index, (part, part_normals, part_offsets) in enumerate(planes):
         start = len(faces)
-        others = [plane for plane in planes if plane[0] is not part]
+        other = np.flatnonzero(owners != index)
+        others = (all_normals[other], all_offsets[other], [all_corners[g] for g in other])
         for face, normal, offset in zip(part.faces, part_normals, part_offsets, strict=True):
             points = part.vertices[list(face)]
             if _covered(points, normal, offset, others, tolerance=1e-7):
