@@ -20,7 +20,7 @@ def fake_train(calls):
     def train(config, log, resume=False):
         calls.append((config.run_folder, resume))
         score = 0.1 * config.seed + (0.5 if config.pose_nce else 0.2)
-        groups = {g: {"summary": {"mean": {"acc30": score, "mederr": 100 * (1 - score)}}} for g in ("seen", "unseen")}
+        groups = {g: {"summary": {"mean": {"acc30": score, "mederr": 100 * (1 - score)}}} for g in ("base", "novel")}
         os.makedirs(config.run_folder, exist_ok=True)
         with open(os.path.join(config.run_folder, "eval.json"), "w") as f:
             json.dump({"groups": groups}, f)
@@ -35,10 +35,11 @@ def test_every_variant_and_seed_runs_once_and_a_restart_skips_finished_runs(tmp_
     table = ablation.run_ablation(RECIPES["demo"], str(tmp_path), seeds=2, say=lambda text: None)
     assert len(calls) == 2 * len(ablation.VARIANTS) and all(resume for _, resume in calls)
     assert len({folder for folder, _ in calls}) == len(calls)
-    mean, std, n = table["angle only"]["unseen"]["acc30"]
+    mean, std, n = table["angle only"]["novel"]["acc30"]
     assert (mean, n) == (pytest.approx(0.25), 2) and std == pytest.approx(np.std([0.2, 0.3], ddof=1))
     text = (tmp_path / "ablation.md").read_text()
     assert "| angle + PoseNCE linear | 2 | 0.550 ± 0.071 |" in text and "0.85 | 9.6 | 0.62 | 29.3 |" in text
+    assert "| +0.300 ± 0.000 |" in text  # paired by seed: PoseNCE − angle only is 0.3 at both seeds
     assert (tmp_path / "ablation.png").stat().st_size > 0 and (tmp_path / "curves.png").stat().st_size > 0
     os.remove(os.path.join(calls[3][0], "eval.json"))  # an unfinished run: the restart trains only that one
     calls.clear()
@@ -64,3 +65,16 @@ def test_with_epochs_moves_the_lr_step_in_proportion():
     assert ablation.with_epochs(dataclasses.replace(base, lr_step=0), 4).lr_step == 0
     changed = {k for k, v in ablation.with_epochs(base, 8).as_dict().items() if v != base.as_dict()[k]}
     assert changed == {"epochs", "lr_step"}
+
+
+def test_differences_are_paired_by_seed_with_their_standard_error():
+    rng = np.random.default_rng(4)
+    base, other = rng.uniform(0.2, 0.6, 5), rng.uniform(0.2, 0.6, 5)
+    results = {
+        "angle only": [{"novel": {"acc30": b}} for b in base],
+        "angle + InfoNCE": [{"novel": {"acc30": o}} for o in other],
+    }
+    mean, se, n = ablation.differences(results, "novel")["angle + InfoNCE"]
+    diff = other - base
+    assert n == 5 and mean == pytest.approx(diff.mean()) and se == pytest.approx(diff.std(ddof=1) / np.sqrt(5))
+    assert "angle only" not in ablation.differences(results, "novel")

@@ -1,16 +1,17 @@
-"""The paper's loss ablation (its Table 5) repeated on the built-in synthetic benchmark, over several seeds.
+"""The paper's loss ablation (its Table 5) repeated on the built-in procedural benchmark, over several seeds.
 
-    python -m pcjax.experiments.ablation --out runs/ablation            # 6 variants x 3 seeds, about 45 min
-    python -m pcjax.experiments.ablation --out runs/ablation --quick    # 1 seed, 2 epochs, about 5 min
+    python -m pcjax.experiments.ablation --out runs/ablation            # 6 variants x 5 seeds of the demo recipe
+    python -m pcjax.experiments.ablation --out runs/ablation --quick    # 1 seed, 2 epochs: a check that it runs
 
-Every variant trains from the same recipe (the demo's, `pcjax.config.RECIPES["demo"]`, shortened to EPOCHS with
-its lr step moved in proportion; or --recipe, --epochs) on the same data for the same number of steps, and is
-evaluated on the seen and the unseen (held-out) classes. Runs go to OUT/runs/<variant>-seed<k>/ (each a normal
-training run folder: logs, curves.png, eval.json); an interrupted ablation started again continues the unfinished
-run from its newest checkpoint and skips the finished ones.
-Writes OUT/ablation.md (seen and unseen Acc30 / MedErr, mean ± standard deviation over seeds, beside the
-paper's Table 5), OUT/ablation.json, OUT/ablation.png (bars with error bars) and OUT/curves.png (every run's
-validation Acc30 per epoch).
+Every variant trains from the same recipe (the demo's, `pcjax.config.RECIPES["demo"]`, at its full length unless
+--epochs shortens it, the lr step moved in proportion; or --recipe) on the same data for the same number of steps,
+and is evaluated on the dataset's groups (procedural: base classes on held-out instances, and novel classes).
+Runs go to OUT/runs/<variant>-seed<k>/ (each a normal training run folder: logs, curves.png, eval.json); an
+interrupted ablation started again continues the unfinished run from its newest checkpoint and skips the finished
+ones; --seeds can grow between calls.
+Writes OUT/ablation.md (Acc30 / MedErr per group, mean ± standard deviation over seeds, each variant's difference
+to the angle-only runs of the same seeds with its standard error, beside the paper's Table 5), OUT/ablation.json,
+OUT/ablation.png (bars with error bars) and OUT/curves.png (every run's validation Acc30 per epoch).
 """
 
 import dataclasses
@@ -33,8 +34,8 @@ VARIANTS = {
     "angle + PoseNCE square": ({"weighting": "square"}, "angle + PoseNCE square"),
     "PoseNCE linear, no flip / rotation": ({"flip": False, "rot": 0.0}, None),
 }
-GROUPS = ("seen", "unseen")
-EPOCHS = 6  # per run: 6 variants x 3 seeds x about 2.4 minutes (ResNet-18, 32 px): about 45 minutes on 2 CPU cores
+BASELINE = "angle only"
+SEEDS = 5
 QUICK_EPOCHS = 2
 
 
@@ -70,10 +71,15 @@ def is_finished(config: configs.TrainConfig) -> bool:
 
 
 def run_results(config: configs.TrainConfig) -> dict:
-    """{group: {"acc30", "mederr"}} (class means) of a finished run."""
+    """{group: {"acc30", "mederr"}} (class means) of a finished run, groups in eval.json's order."""
     with open(os.path.join(config.run_folder, "eval.json")) as f:
         groups = json.load(f)["groups"]
-    return {g: {k: groups[g]["summary"]["mean"][k] for k in ("acc30", "mederr")} for g in GROUPS if g in groups}
+    return {g: {k: groups[g]["summary"]["mean"][k] for k in ("acc30", "mederr")} for g in groups}
+
+
+def groups_of(results: dict) -> list:
+    """The evaluation groups present in {variant: [per-seed results]}, in first-seen order."""
+    return list(dict.fromkeys(g for runs in results.values() for r in runs for g in r))
 
 
 def aggregate(results: dict) -> dict:
@@ -81,7 +87,7 @@ def aggregate(results: dict) -> dict:
     table = {}
     for variant, runs in results.items():
         table[variant] = {}
-        for group in GROUPS:
+        for group in groups_of(results):
             for metric in ("acc30", "mederr"):
                 values = np.array([r[group][metric] for r in runs if group in r], np.float64)
                 if values.size:
@@ -90,24 +96,48 @@ def aggregate(results: dict) -> dict:
     return table
 
 
-def markdown(table: dict, paper: dict, heading: str) -> str:
-    """The ablation table: our seen/unseen Acc30 and MedErr (mean ± std over seeds) beside the paper's Table 5."""
+def differences(results: dict, group: str, metric: str = "acc30") -> dict:
+    """{variant: (mean, standard error, n)} of the per-seed difference variant − BASELINE on `group` (paired by
+    seed: both runs saw the same initial weights and data order); SE = std(ddof 1)/√n, NaN for n < 2."""
+    base = results.get(BASELINE, [])
+    out = {}
+    for variant, runs in results.items():
+        pairs = [
+            r[group][metric] - b[group][metric] for r, b in zip(runs, base, strict=False) if group in r and group in b
+        ]
+        if variant != BASELINE and pairs:
+            values = np.array(pairs, np.float64)
+            se = float(values.std(ddof=1) / np.sqrt(values.size)) if values.size > 1 else float("nan")
+            out[variant] = (float(values.mean()), se, int(values.size))
+    return out
+
+
+def markdown(table: dict, paper: dict, heading: str, results: dict | None = None) -> str:
+    """The ablation table: Acc30 and MedErr per group (mean ± std over seeds), the Acc30 difference to the angle-only
+    runs of the same seeds (± its standard error) on the last group, beside the paper's Table 5."""
     columns = paper.get("columns", [])
+    groups = list(dict.fromkeys(g for v in table.values() for g in v))
+    last = groups[-1] if groups else ""
+    diffs = differences(results, last) if results else {}
     lines = [
         heading,
         "",
-        "| variant | seeds | seen Acc30 | seen MedErr (°) | unseen Acc30 | unseen MedErr (°) | "
+        "| variant | seeds | "
+        + " | ".join(f"{g} Acc30 | {g} MedErr (°)" for g in groups)
+        + f" | {last} Acc30 − angle only (± SE) | "
         + " | ".join(f"paper {c.replace('_', ' ')}" for c in columns)
         + " |",
-        "|" + " --- |" * (6 + len(columns)),
+        "|" + " --- |" * (3 + 2 * len(groups) + len(columns)),
     ]
-    for variant, groups in table.items():
+    for variant, by_group in table.items():
         cells = []
-        seeds = max((v[2] for g in groups.values() for v in g.values()), default=0)
-        for group in GROUPS:
+        seeds = max((v[2] for g in by_group.values() for v in g.values()), default=0)
+        for group in groups:
             for metric, spec in (("acc30", ".3f"), ("mederr", ".1f")):
-                mean, std, _ = groups.get(group, {}).get(metric, (float("nan"), float("nan"), 0))
+                mean, std, _ = by_group.get(group, {}).get(metric, (float("nan"), float("nan"), 0))
                 cells.append(f"{mean:{spec}} ± {std:{spec}}")
+        mean, se, _ = diffs.get(variant, (float("nan"), float("nan"), 0))
+        cells.append("–" if variant == BASELINE else f"{mean:+.3f} ± {se:.3f}")
         row = paper.get(VARIANTS[variant][1] or "", [None] * len(columns))
         cells += ["–" if v is None else f"{v:g}" for v in row]
         lines.append(f"| {variant} | {seeds} | " + " | ".join(cells) + " |")
@@ -124,14 +154,15 @@ def bar_plot(path: str, table: dict) -> None:
     x = np.arange(len(names))
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
     for ax, metric, label in ((axes[0], "acc30", "Acc30 (class mean)"), (axes[1], "mederr", "MedErr (°)")):
-        for k, group in enumerate(GROUPS):
+        groups = list(dict.fromkeys(g for v in table.values() for g in v))
+        for k, group in enumerate(groups):
             stats = [table[n].get(group, {}).get(metric, (np.nan, np.nan, 0)) for n in names]
             ax.bar(x + (k - 0.5) * 0.38, [s[0] for s in stats], 0.38, yerr=[s[1] for s in stats], capsize=3,
                    label=f"{group} classes")  # fmt: skip
         ax.set_xticks(x, names, rotation=30, ha="right", fontsize=8)
         ax.set_ylabel(label)
         ax.legend(fontsize=8)
-    fig.suptitle("loss ablation on the synthetic benchmark (mean ± std over seeds)")
+    fig.suptitle("loss ablation on the procedural benchmark (mean ± std over seeds)")
     fig.tight_layout()
     save_figure_png(fig, path)
 
@@ -151,7 +182,7 @@ def curves_plot(path: str, plan: list) -> None:
             ax.plot([r["epoch"] for r in epochs], [r.get("val_acc30", np.nan) for r in epochs], "o-",
                     color=colours[variant], alpha=0.7, label=variant if seed == 0 else None)  # fmt: skip
     ax.set_xlabel("epoch")
-    ax.set_ylabel("val Acc30 (class mean, seen + unseen)")
+    ax.set_ylabel("val Acc30 (class mean over all validation classes)")
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=7)
     fig.tight_layout()
@@ -183,11 +214,11 @@ def run_ablation(base: configs.TrainConfig, out: str, seeds: int, say=print) -> 
     table = aggregate(results)
     paper = evaluation.read_paper_tables().get("ablation_loss", {})
     heading = (
-        f"Synthetic benchmark, {base.arch} at {base.image_size} px, {base.epochs} epochs"
+        f"{base.dataset} benchmark, {base.arch} at {base.image_size} px, {base.epochs} epochs"
         + (f" ({base.steps} steps)" if base.steps else "")
         + f", {seeds} seed(s) per variant; paper: Pascal3D+ and Pix3D (Table 5)."
     )
-    text = markdown(table, paper, heading)
+    text = markdown(table, paper, heading, results)
     atomic_write_bytes(os.path.join(out, "ablation.md"), text.encode())
     atomic_write_json(
         os.path.join(out, "ablation.json"), {"table": table, "results": results, "config": base.as_dict()}
@@ -202,17 +233,13 @@ def main(argv=None) -> int:
     parser = OneLineParser(prog="python -m pcjax.experiments.ablation", description=__doc__.split("\n")[0])
     parser.add_argument("--out", default=os.path.join("runs", "ablation"), help="ablation folder")
     parser.add_argument("--recipe", default="demo", choices=sorted(configs.RECIPES), help="base recipe")
-    parser.add_argument("--seeds", type=int_at_least(1), help="seeds per variant (default 3; --quick: 1)")
-    parser.add_argument(
-        "--epochs",
-        type=int_at_least(1),
-        help=f"epochs of every run (default: {EPOCHS} with the demo recipe, else the recipe's)",
-    )
+    parser.add_argument("--seeds", type=int_at_least(1), help=f"seeds per variant (default {SEEDS}; --quick: 1)")
+    parser.add_argument("--epochs", type=int_at_least(1), help="epochs of every run (default: the recipe's)")
     parser.add_argument("--quick", action="store_true", help=f"1 seed, {QUICK_EPOCHS} epochs: a check that it runs")
     args = parser.parse_args(argv)
-    seeds = args.seeds or (1 if args.quick else 3)
+    seeds = args.seeds or (1 if args.quick else SEEDS)
     recipe = configs.RECIPES[args.recipe]
-    epochs = args.epochs or (QUICK_EPOCHS if args.quick else EPOCHS if args.recipe == "demo" else recipe.epochs)
+    epochs = args.epochs or (QUICK_EPOCHS if args.quick else recipe.epochs)
     if seeds < 1 or epochs < 1:
         parser.error("--seeds and --epochs must be >= 1")
     base = with_epochs(recipe, epochs)
