@@ -1,6 +1,6 @@
 """Train PoseContrast (angle loss + PoseNCE) with a jit-compiled step pmapped over the local devices.
 
-    python train.py                                   # the demo: synthetic dataset, small model, a few minutes
+    python train.py                                   # the demo: procedural 100-class benchmark, small model, ~10 min
     python train.py --recipe pascal3d --data-root data/Pascal3D --init moco_v2.safetensors --out runs/p3d
     python train.py --recipe objectnet3d-zero-shot --data-root data/ObjectNet3D --init moco_v2.safetensors
     python train.py --dataset path/to/table.csv --data-root path/to/images --arch resnet18 --image-size 96
@@ -132,8 +132,10 @@ def main(argv=None) -> int:
     started = time.perf_counter()
     try:
         if args.recipe == "demo":
+            novel = ": trained on its base classes, evaluated on them and on novel classes it never sees"
             log.info(
-                "demo: ResNet-18 from scratch on the synthetic dataset (python train.py --help for the real thing)"
+                f"demo: ResNet-18 from scratch on the {config.dataset} dataset"
+                f"{novel if config.dataset == 'procedural' else ''} (python train.py --help for the real thing)"
             )
         code = training.train(config, log, resume=args.resume)
         if args.recipe == "demo":

@@ -156,8 +156,9 @@ def initial_model(config: TrainConfig, key, log: RunLog):
     import jax.numpy as jnp
 
     from pcjax import model
+    from pcjax.pretrain.weights import load_init  # a pcjax weights file, or a torch checkpoint (MoCo) through convert/
 
-    loaded_params, loaded_state = model.load(config.init) if config.init else ({}, {})
+    loaded_params, loaded_state = load_init(config.init) if config.init else ({}, {})
     if "encoder" in loaded_params:
         arch = model.encoder_arch(loaded_params["encoder"])
         if arch != config.arch:
@@ -606,8 +607,25 @@ def finish(run: Run) -> None:
         final_report(run, params, state)
 
 
+def group_summary(evaluated: dict, chance_acc30: float, chance_mederr: float) -> str:
+    """One line per validation group: its class-mean Acc30 / MedErr (degrees) beside the prior-only baseline's and
+    chance's, as a markdown table."""
+    lines = [
+        "| group | classes | objects | Acc30 | MedErr | prior-only Acc30 / MedErr | chance Acc30 / MedErr |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, group in evaluated.items():
+        mean, prior = group["summary"]["mean"], group["mean_pose_baseline"]["mean"]
+        classes, objects = len(group["summary"]["classes"]), len(group["rows"]["cls_name"])
+        lines.append(
+            f"| {name} | {classes} | {objects} | {mean['acc30']:.3f} | {mean['mederr']:.1f}° | "
+            f"{prior['acc30']:.3f} / {prior['mederr']:.1f}° | {chance_acc30:.4f} / {chance_mederr:.1f}° |"
+        )
+    return "\n".join(lines)
+
+
 def final_report(run: Run, params, state) -> None:
-    """Per-class Acc30 / MedErr on each validation group (synthetic: seen and unseen classes), chance and a
+    """Per-class Acc30 / MedErr on each validation group (procedural: base and novel classes), chance and a
     prior-only baseline, the paper's figures where they exist; eval.json and eval.png in the run folder."""
     from pcjax import metrics
     from pcjax.data import table as tables
@@ -640,6 +658,7 @@ def final_report(run: Run, params, state) -> None:
         f"chance: uniformly random rotations have acc30 = (θ - sin θ)/π at θ = 30° = {chance:.4f} "
         f"and mederr {chance_median:.1f}°"
     )
+    log.info("\n" + group_summary(evaluated, chance, chance_median))
     if config.skip_bad:
         result["left_out"] = {**run.left_out, "train_samples_replaced": run.replaced}
         result["bad_images"] = sorted(run.bad_paths)

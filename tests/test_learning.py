@@ -23,6 +23,7 @@ def test_a_short_run_learns_more_than_the_prior(tmp_path):
     synthetic.build_dataset(root, images=32, seed=3, size=48, val_fraction=0.0)
     run = dataclasses.replace(
         config.RECIPES["demo"],
+        dataset="synthetic",
         data_root=str(root),
         out=str(tmp_path / "run"),
         bs=8,

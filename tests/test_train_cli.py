@@ -24,9 +24,11 @@ train = runpy.run_path(str(REPO / "train.py"), run_name="train_cli")  # the comm
 evaluate = runpy.run_path(str(REPO / "evaluate.py"), run_name="evaluate_cli")
 
 TOTAL_STEPS = 9
-# The demo's settings (synthetic set, ResNet-18, lr 1e-3) shrunk to 32 px, batch 4 and 9 steps over 2 epochs of
-# about 6 steps, lr / 10 from epoch 2: the run crosses an epoch boundary (validation, checkpoint) and the decay.
-TINY = ["--demo", "--image-size", "32", "--bs", "4", "--epochs", "2", "--lr-step", "2", "--steps", str(TOTAL_STEPS)]
+# The demo's settings (ResNet-18, lr 1e-3) on the hand-made synthetic set, shrunk to 32 px, batch 4 and 9 steps over
+# 2 epochs of about 6 steps, lr / 10 from epoch 2: the run crosses an epoch boundary (validation, checkpoint) and the
+# decay.
+TINY = ["--demo", "--dataset", "synthetic", "--image-size", "32", "--bs", "4", "--epochs", "2", "--lr-step", "2"]
+TINY += ["--steps", str(TOTAL_STEPS)]
 TINY += ["--save-every", "3", "--workers", "1"]
 
 
@@ -274,6 +276,26 @@ def test_chance_level_is_the_volume_of_a_30_degree_ball_in_so3():
     assert evaluation.uniform_chance_acc(30.0) == pytest.approx(np.mean(angles <= 30.0), abs=1e-3)
     assert evaluation.uniform_chance_acc(180.0) == pytest.approx(1.0)
     assert evaluation.uniform_chance_median_deg() == pytest.approx(np.median(angles), abs=0.5)
+
+
+@pytest.mark.slow
+def test_demo_on_the_procedural_benchmark_reports_base_and_novel_classes(env, tmp_path):
+    """The demo's own dataset (a tiny procedural set of 10 classes, 8 base and 2 novel): both groups, baselines."""
+    from pcjax.data import procedural
+
+    root = tmp_path / "procedural"
+    procedural.build_dataset(root, images=60, classes=10, size=48)
+    out, log = tmp_path / "run", tmp_path / "console.log"
+    args = ["--demo", "--data-root", str(root), "--image-size", "32", "--bs", "4", "--epochs", "1", "--steps", "2"]
+    process = launch([*args, "--workers", "1", "--out", str(out)], env, log)
+    assert process.wait(timeout=600) == 0, log.read_text()
+    console = log.read_text()
+    for expected in ("base classes", "novel classes", "prior-only baseline", "chance: uniformly random rotations"):
+        assert expected in console
+    report = json.loads((out / "eval.json").read_text())
+    assert set(report["groups"]) == {"base", "novel"}
+    assert set(report["groups"]["novel"]["summary"]["classes"]) == {"n000", "n001"}
+    assert all(name.startswith("b") for name in report["groups"]["base"]["summary"]["classes"])
 
 
 def test_missing_synthetic_set_is_built(tmp_path):
