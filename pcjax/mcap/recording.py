@@ -173,7 +173,7 @@ class Recording:
                         index.message_start_time,
                         index.message_end_time,
                         self._indexed_count(index, wanted),
-                        repr(err),
+                        f"{type(err).__name__}: {err}".splitlines()[0],
                     )
                 )
                 batch = []
