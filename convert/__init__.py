@@ -2,6 +2,7 @@
 
     params, state = convert.load_torch_checkpoint("moco_v2_800ep_pretrain.pth.tar")   # arch inferred
     convert.save_torch_checkpoint("out.pth", params, state)                          # net_feat/net_vp or plain
+    convert.save_moco_checkpoint("moco.pth.tar", params, state, epoch=200)          # pcjax.moco trees, official layout
 
 Command line: ``python -m convert SRC DST [--arch ARCH] [--verify]``. Needs torch; ``import pcjax`` does not.
 """
@@ -23,6 +24,7 @@ from convert.errors import (
     UnknownFormatError,
     UnsafeCheckpointError,
 )
+from convert.moco import moco_state_dict, save_moco_checkpoint
 
 __all__ = [
     "ArchitectureError",
@@ -34,8 +36,10 @@ __all__ = [
     "UnsafeCheckpointError",
     "convert_to_safetensors",
     "load_torch_checkpoint",
+    "moco_state_dict",
     "read_torch_checkpoint",
     "read_weights",
+    "save_moco_checkpoint",
     "save_torch_checkpoint",
     "torch_state_dicts",
 ]
