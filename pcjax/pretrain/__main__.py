@@ -1,0 +1,129 @@
+"""MoCo v2 self-supervised pretraining in JAX, jit-compiled and pmapped over the local devices.
+
+    python -m pcjax.pretrain --dataset path/to/table.csv --data-root path/to/images --out runs/moco
+    python -m pcjax.pretrain --images path/to/folder --arch resnet18 --image-size 96 --bs 64 --queue 4096
+    python -m pcjax.pretrain --mcap robot.mcap --image-topic /camera/image --out runs/moco-robot
+    python -m pcjax.pretrain --out runs/moco --resume ...      # continue the newest checkpoint of runs/moco exactly
+    python train.py --dataset table.csv --init runs/moco/weights.safetensors     # fine-tune PoseContrast from it
+
+Defaults are MoCo v2's (Chen et al. 2020; the official main_moco.py with --mlp --aug-plus --cos --moco-t 0.2):
+ResNet-50 with a 2048-2048-128 projection, queue of 65,536 keys, key momentum 0.999, τ = 0.2, batch 256, SGD lr
+0.03·B/256, momentum 0.9, weight decay 1e-4, cosine schedule over 200 epochs, 224 px views. Writes under --out:
+train.log, metrics.jsonl, checkpoints/step-…/, and at the end weights.safetensors (pcjax weights of the query
+encoder) and, when torch is installed, moco_v2.pth.tar in the official checkpoint layout. docs/pretraining.md.
+
+Exit status as train.py's: 0 done; 1 bad input (options, images, a non-empty --out: one line says what); 2 bad
+command line; 3 the loss or a gradient became NaN or infinite; 130 SIGINT, 143 SIGTERM (checkpointed: --resume).
+"""
+
+import argparse
+import dataclasses
+import glob
+import os
+import sys
+
+from pcjax.config import flag_of
+from pcjax.pretrain.config import DEFAULTS, PretrainConfig
+
+
+class OneLineErrors(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line (no usage dump), exit status 2."""
+
+    def error(self, message):
+        self.exit(2, f"error: {message} (python -m pcjax.pretrain --help lists the options)\n")
+
+
+def _value_type(f):
+    """int / float / str for a field, from its annotation (`int | None` -> int)."""
+    text = f.type.__name__ if isinstance(f.type, type) else str(f.type)
+    return {"int": int, "float": float}.get(text.split(" | ")[0], str)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """One option per PretrainConfig field (defaults left None: the dataclass fills them), plus run control."""
+    parser = OneLineErrors(
+        prog="python -m pcjax.pretrain",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__,
+    )
+    for f in dataclasses.fields(PretrainConfig):
+        default = getattr(DEFAULTS, f.name)
+        shown = "" if default is None else f" (default {default})"
+        options = {"help": f.metadata["help"] + shown, "default": None, "dest": f.name}
+        if f.metadata["choices"]:
+            options["choices"] = f.metadata["choices"]
+        if f.default is True or f.default is False:
+            options["action"] = argparse.BooleanOptionalAction
+        else:
+            options["type"] = _value_type(f)
+        parser.add_argument(flag_of(f), **options)
+    parser.add_argument("--resume", action="store_true", help="continue from the newest checkpoint under --out")
+    parser.add_argument("--overwrite", action="store_true", help="start afresh in a non-empty --out, deleting the run")
+    return parser
+
+
+def parse_args(argv):
+    """argv -> (PretrainConfig, run-control namespace)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.resume and args.overwrite:
+        parser.error("--resume and --overwrite are exclusive")
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(PretrainConfig)}
+    try:
+        config = dataclasses.replace(DEFAULTS, **{k: v for k, v in given.items() if v is not None})
+    except ValueError as error:
+        parser.error(str(error))
+    if config.source is None:
+        parser.error("give the images: --dataset (a table), --images (a folder) or --mcap with --image-topic")
+    return config, args
+
+
+def prepare_out(config: PretrainConfig, *, resume: bool, overwrite: bool) -> None:
+    """train.py's refusal of a used --out (pcjax.training.prepare_run_folder); --overwrite also deletes the
+    pretraining outputs."""
+    from pcjax import training
+    from pcjax.pretrain.run import RUN_OUTPUTS
+
+    out = config.run_folder
+    if overwrite and os.path.isdir(out):
+        for name in RUN_OUTPUTS:
+            for path in glob.glob(os.path.join(glob.escape(out), name)):
+                os.unlink(path)
+    training.prepare_run_folder(out, resume=resume, overwrite=overwrite)
+
+
+def main(argv=None) -> int:
+    config, args = parse_args(sys.argv[1:] if argv is None else argv)
+    from pcjax import training
+    from pcjax.runlog import RunLog
+
+    try:
+        prepare_out(config, resume=args.resume, overwrite=args.overwrite)
+        log = RunLog(config.run_folder, True)
+    except (ValueError, OSError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    from pcjax.pretrain.run import pretrain
+
+    try:
+        return pretrain(config, log, resume=args.resume)
+    except training.NonFiniteLoss as error:
+        log.error(str(error))
+        log.record({"kind": "error", "message": str(error)})
+        return 3
+    except (ValueError, FileExistsError, OSError) as error:
+        log.error(str(error).splitlines()[0] if str(error) else repr(error))
+        return 1
+    except (training.Interrupted, KeyboardInterrupt) as stop:
+        from pcjax import checkpoint
+
+        newest = checkpoint.latest(config.run_folder) or "none yet"
+        log.error(f"{str(stop) or 'SIGINT: stopped'}; newest checkpoint {newest}; continue with --resume")
+        return stop.exit_code if isinstance(stop, training.Interrupted) else 130
+    finally:
+        log.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
