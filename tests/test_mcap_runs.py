@@ -136,12 +136,12 @@ def test_an_output_that_is_the_input_is_refused_before_any_work(tmp_path, capsys
 @pytest.mark.parametrize(
     ("option", "message"),
     [
-        (["--max-skew-ms", "inf"], "argument --max-skew-ms: must be a finite number >= 0, got inf"),
-        (["--max-skew-ms", "nan"], "argument --max-skew-ms: must be a finite number >= 0, got nan"),
-        (["--max-skew-ms", "-1"], "argument --max-skew-ms: must be a finite number >= 0, got -1"),
-        (["--batch-size", "0"], "argument --batch-size: must be an integer >= 1, got 0"),
-        (["--image-size", "8"], "argument --image-size: must be an integer >= 32, got 8"),
-        (["--depth-m", "0"], "argument --depth-m: must be a finite number > 0, got 0"),
+        (["--max-skew-ms", "inf"], "argument --max-skew-ms: must be a finite number, got inf"),
+        (["--max-skew-ms", "nan"], "argument --max-skew-ms: must be a finite number, got nan"),
+        (["--max-skew-ms", "-1"], "argument --max-skew-ms: must be >= 0, got -1"),
+        (["--batch-size", "0"], "argument --batch-size: must be >= 1, got 0"),
+        (["--image-size", "8"], "argument --image-size: must be >= 32, got 8"),
+        (["--depth-m", "0"], "argument --depth-m: must be > 0, got 0"),
         (["--depth-m", "2"], "--calibration-topic and --depth-m go together (the transforms need both)"),
     ],
 )

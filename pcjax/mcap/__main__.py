@@ -7,8 +7,6 @@ SIGINT (Ctrl-C) and SIGTERM (timeout, docker stop, Slurm) stop the run after the
 finished with the frames so far, and the exit status is 130 or 143. A second signal stops at once, leaving no output.
 """
 
-import argparse
-import math
 import os
 import shlex
 import signal
@@ -16,11 +14,10 @@ import sys
 import threading
 from collections import Counter
 
-from pcjax import evaluation, model
+from pcjax import cli, evaluation, model
 from pcjax.mcap.recording import ChunkSkipped
 from pcjax.mcap.run import (
     EXIT_FAILED,
-    EXIT_USAGE,
     NoFrames,
     RunReport,
     annotate_recording,
@@ -33,29 +30,8 @@ from pcjax.runlog import Progress
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
-class OneLineParser(argparse.ArgumentParser):
-    """Usage errors in one line: "error: MESSAGE (python -m pcjax.mcap --help lists the options)", exit 2."""
-
-    def error(self, message):
-        self.exit(EXIT_USAGE, f"error: {message} ({self.prog} --help lists the options)\n")
-
-
-def _number(kind, test, wanted: str):
-    def convert(text: str):
-        try:
-            value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be {wanted}, got {text!r}") from None
-        if not test(value):
-            raise argparse.ArgumentTypeError(f"must be {wanted}, got {text}")
-        return value
-
-    convert.__name__ = kind.__name__
-    return convert
-
-
 def parse_args(argv):
-    parser = OneLineParser(
+    parser = cli.OneLineParser(
         prog="python -m pcjax.mcap",
         description="Predict object viewpoints on the images of an MCAP recording and write them to an MCAP that "
         "Foxglove shows over the source images (docs/mcap.md).",
@@ -70,7 +46,7 @@ def parse_args(argv):
     )
     parser.add_argument(
         "--max-skew-ms",
-        type=_number(float, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0"),
+        type=cli.finite_float(low=0),
         default=50.0,
         help="largest box-to-frame stamp difference (ms)",
     )
@@ -86,16 +62,14 @@ def parse_args(argv):
     )
     parser.add_argument(
         "--depth-m",
-        type=_number(float, lambda v: math.isfinite(v) and v > 0, "a finite number > 0"),
+        type=cli.finite_float(above=0),
         help="distance (m, along the optical axis) at which the transforms put each object",
     )
     parser.add_argument("--out", required=True, help="output MCAP")
-    parser.add_argument(
-        "--batch-size", type=_number(int, lambda v: v >= 1, "an integer >= 1"), default=32, help="crops per batch"
-    )
+    parser.add_argument("--batch-size", type=cli.int_at_least(1), default=32, help="crops per batch")
     parser.add_argument(
         "--image-size",
-        type=_number(int, lambda v: v >= 32, "an integer >= 32"),
+        type=cli.image_size,
         help="crop size (default: the weights' image_size, else 224)",
     )
     args = parser.parse_args(argv)

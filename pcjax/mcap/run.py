@@ -7,7 +7,6 @@ exit codes are recorded in the output's "pcjax.run" metadata, so they are part o
 
 import dataclasses
 import json
-import math
 import os
 import signal
 import struct
@@ -18,6 +17,7 @@ import cv2
 import numpy as np
 from mcap.exceptions import McapError
 
+from pcjax import limits
 from pcjax.data import preprocess_crop
 from pcjax.inference import predict_crops
 from pcjax.mcap.matching import BOX_DELAY_MS, BoxMatcher, CalibrationTrack, valid_boxes, whole_frame
@@ -227,17 +227,15 @@ def check_output_path(out_path, inputs: dict) -> None:
 
 
 def check_settings(*, image_topics, batch_size, max_skew_ms, image_size, calibration_topic, depth_m) -> None:
-    """ValueError naming the first setting out of range (they cross from the command line or a caller)."""
+    """ValueError naming the first setting out of range (pcjax.limits' rules: they cross from the command line or
+    a caller)."""
     if not image_topics:
         raise ValueError("no image topic given")
-    if not isinstance(batch_size, int) or batch_size < 1:
-        raise ValueError(f"batch size must be an integer >= 1, got {batch_size!r}")
-    if not isinstance(image_size, int) or image_size < 1:
-        raise ValueError(f"image size must be an integer >= 1, got {image_size!r}")
-    if not (isinstance(max_skew_ms, int | float) and math.isfinite(max_skew_ms) and max_skew_ms >= 0):
-        raise ValueError(f"max skew must be a finite number of ms >= 0, got {max_skew_ms!r}")
-    if depth_m is not None and not (isinstance(depth_m, int | float) and math.isfinite(depth_m) and depth_m > 0):
-        raise ValueError(f"depth must be a finite number of metres > 0, got {depth_m!r}")
+    limits.check_number(batch_size, "batch size", low=1, integer=True)
+    limits.check_number(image_size, "image size", low=1, integer=True)
+    limits.check_number(max_skew_ms, "max skew (ms)", low=0)
+    if depth_m is not None:
+        limits.check_number(depth_m, "depth (m)", above=0)
     if (calibration_topic is None) != (depth_m is None):
         raise ValueError("a calibration topic and a depth go together (the transforms need both)")
 
