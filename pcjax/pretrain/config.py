@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 from pcjax import moco
 from pcjax.config import ARCHS, MIN_IMAGE_SIZE, _above, _at_least, _option, flag_of
+from pcjax.datasets import DATASETS
 
 SPLITS = ("train", "all")
 CROPS = ("image", "box")
@@ -21,7 +22,7 @@ class PretrainConfig:
     224 px crops)."""
 
     dataset: str | None = _option(
-        None, "images of a dataset table: pascal3d | objectnet3d | synthetic | path of a table (CSV)", trajectory=True
+        None, f"images of a dataset table: {' | '.join(DATASETS)} | path of a table (CSV)", trajectory=True
     )
     data_root: str | None = _option(None, "dataset folder; table image paths are relative to it")
     split: str = _option(

@@ -35,11 +35,11 @@ def table_source(dataset: str, data_root: str | None, *, split: str = "train", c
     from pcjax.data import table as tables
 
     entry, table_path, root = datasets.resolve(dataset, data_root)
-    if entry.name == "synthetic":
+    if entry.render is not None:  # a built-in rendered dataset: rendered as train.py would, when absent
         from pcjax import training
         from pcjax.config import PAPER
 
-        training.ensure_synthetic(table_path, root, PAPER.synthetic_images, log)
+        training.ensure_rendered(entry, table_path, root, PAPER.synthetic_images, log)
     table = tables.read_table(table_path, root=root)
     rows = datasets.training_rows(entry, table) if split == "train" else tables.select(table, split="all")
     paths = [os.path.join(root, path) for path in rows["im_path"]]
