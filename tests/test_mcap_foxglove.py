@@ -199,3 +199,27 @@ def test_optical_rotation_is_a_half_turn_about_x_of_the_viewer_rotation():
     # at a = e = i = 0 the camera looks at the object's -y side with its up axis z pointing up on the image: in the
     # optical frame (y down, z forward) z maps to -y and -y (towards the camera) to -z
     np.testing.assert_allclose(pcjax_mcap.optical_rotation([0, 0, 0]), [[1, 0, 0], [0, 0, -1], [0, 1, 0]], atol=1e-12)
+
+
+def test_calibration_messages_are_parsed_and_checked():
+    from mcap.records import Channel, Message, Schema
+
+    parse = pcjax_mcap.MessageParser([IMAGE_TOPIC], CALIBRATION_TOPIC)
+    schema = Schema(id=1, name="foxglove.CameraCalibration", encoding="jsonschema", data=b"{}")
+    channel = Channel(id=1, topic=CALIBRATION_TOPIC, message_encoding="json", schema_id=1, metadata={})
+
+    def message(body):
+        return Message(
+            channel_id=1, sequence=0, log_time=stamp(0), publish_time=stamp(0), data=json.dumps(body).encode()
+        )
+
+    good = {"timestamp": {"sec": 5, "nsec": 7}, "frame_id": "camera", "width": 64, "height": 48,
+            "K": np.ravel(K).tolist()}  # fmt: skip
+    found = parse(schema, channel, message(good))
+    assert (found.stamp, found.frame_id, found.width, found.height) == (5 * 10**9 + 7, "camera", 64, 48)
+    np.testing.assert_array_equal(found.k, K)
+    for bad, reason in [({"K": [0.0] * 9}, "not a pinhole camera matrix"), ({"K": [1.0] * 8}, "K must be 9"),
+                        ({"width": 0}, "for a 0x48 image")]:  # fmt: skip
+        with pytest.raises(pcjax_mcap.MessageError, match="undecodable calibration") as raised:
+            parse(schema, channel, message({**good, **bad}))
+        assert reason in str(raised.value)

@@ -162,3 +162,31 @@ def test_the_library_refuses_the_same_numbers(weights, tmp_path, settings):  # n
         pcjax_mcap.annotate_recording(
             params, state, "in.mcap", str(tmp_path / "out.mcap"), image_topics=[IMAGE_TOPIC], **settings
         )
+
+
+def test_stop_signals_note_the_first_signal_and_raise_on_the_second():
+    from pcjax.mcap.__main__ import StopSignals
+
+    before = signal.getsignal(signal.SIGTERM)
+    with StopSignals() as stop:
+        assert stop() is None
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.01)  # the handler runs between bytecodes of the main thread
+        assert stop() == signal.SIGTERM
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.01)
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_a_stop_before_the_first_frame_leaves_no_output(weights, tmp_path):  # noqa: F811
+    _, params, state = weights
+    source, out = tmp_path / "in.mcap", tmp_path / "out.mcap"
+    write_foxglove_protobuf(source, image_messages(3))
+    with pytest.raises(pcjax_mcap.NoFrames, match="interrupted by SIGTERM before the first frame") as raised:
+        pcjax_mcap.annotate_recording(
+            params, state, str(source), str(out), image_topics=[IMAGE_TOPIC], image_size=32,
+            stop=lambda: signal.SIGTERM,
+        )  # fmt: skip
+    assert raised.value.report.exit_code == 143
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.mcap"]
