@@ -1,8 +1,9 @@
-"""Input messages: the JSON schemas pcjax reads and writes, and the parsers of image and boxes messages.
+"""Input messages: the JSON schemas pcjax reads and writes, and the parsers of image, boxes and calibration messages.
 
 Images: foxglove.CompressedImage (protobuf, JSON), ROS 2 sensor_msgs/msg/CompressedImage and sensor_msgs/msg/Image
 (rgb8, bgr8, mono8; CDR). Boxes: foxglove.ImageAnnotations (each points annotation is one box, the bounding box of its
-points) or a JSON detections topic (DETECTIONS_SCHEMA). docs/mcap.md lists them with their fields.
+points) or a JSON detections topic (DETECTIONS_SCHEMA). Calibrations: foxglove.CameraCalibration (protobuf, JSON) and
+ROS 2 sensor_msgs/msg/CameraInfo (CDR), of which the intrinsics K are used. docs/mcap.md lists them with their fields.
 """
 
 import base64
