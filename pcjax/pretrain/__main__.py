@@ -22,15 +22,9 @@ import glob
 import os
 import sys
 
+from pcjax.cli import OneLineParser
 from pcjax.config import flag_of
 from pcjax.pretrain.config import DEFAULTS, PretrainConfig
-
-
-class OneLineErrors(argparse.ArgumentParser):
-    """An ArgumentParser whose errors are one line (no usage dump), exit status 2."""
-
-    def error(self, message):
-        self.exit(2, f"error: {message} (python -m pcjax.pretrain --help lists the options)\n")
 
 
 def _value_type(f):
@@ -41,7 +35,7 @@ def _value_type(f):
 
 def build_parser() -> argparse.ArgumentParser:
     """One option per PretrainConfig field (defaults left None: the dataclass fills them), plus run control."""
-    parser = OneLineErrors(
+    parser = OneLineParser(
         prog="python -m pcjax.pretrain",
         description=__doc__.split("\n\n")[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
