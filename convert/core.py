@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from convert import layout
-from convert.errors import NotACheckpointError, UnknownFormatError
+from convert.errors import BadValuesError, NotACheckpointError, UnknownFormatError
 from convert.torch_files import identify, read_torch_file, write_torch_file
 from pcjax import model as pc_model
 
@@ -61,6 +61,10 @@ def read_torch_checkpoint(path, arch: str | None = None) -> Conversion:
         notes.append("the file has no num_batches_tracked (torch < 0.4.1): set to 0, as torch's BatchNorm does")
     layout.check_parts(parts, layouts, checkpoint.prefix, path, checkpoint.stray)
     params, state = layout.torch_to_pytrees(parts, layouts)
+    try:  # the check every loaded tree passes (weights files and checkpoint folders too); dtypes kept as in the file
+        pc_model.check_parameters(params, state, path, resolved, cast=False)
+    except ValueError as err:
+        raise BadValuesError(str(err)) from None
     return Conversion(
         path,
         checkpoint.format,

@@ -21,6 +21,10 @@ class ArchitectureError(ConversionError):
     """The architecture cannot be inferred, is not supported, or differs from the one requested."""
 
 
+class BadValuesError(ConversionError):
+    """The tensors fit the architecture but hold values the model cannot use (NaN or infinity)."""
+
+
 class KeyMismatchError(ConversionError):
     """Tensors missing, unexpected or of the wrong shape. The lists hold every offending key, by name."""
 

@@ -152,7 +152,7 @@ def load(path, opt_state_template=None, like=None):
         params = _match_template(flat, like[0], "params", file)
         state = _match_template(flat, like[1], "state", file)
     else:
-        tree = unflatten({k: v for k, v in flat.items() if not k.startswith("opt")})
+        tree = unflatten({k: v for k, v in flat.items() if not k.startswith("opt")}, file)
         if "params" not in tree:
             raise ValueError(f"{file}: no 'params.*' entries")
         params, state = tree["params"], tree.get("state", {})

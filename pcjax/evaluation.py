@@ -22,16 +22,22 @@ PAPER_TABLES = "paper_tables.json"  # package data: the paper's reported figures
 
 def load_weights(path: str):
     """Weights file, checkpoint folder or run folder -> (params, state, info dict with "source", "arch",
-    "image_size" (None when unknown))."""
-    from pcjax import checkpoint, model, resnet
+    "image_size" (None when unknown)). Either container's parameters pass model.check_parameters (keys, shapes,
+    float or integer, finite) and its image_size limits.image_size, each error naming the file."""
+    from pcjax import checkpoint, limits, model, resnet
 
     if os.path.isdir(path):
         folder = path if os.path.isfile(os.path.join(path, checkpoint.META)) else checkpoint.latest(path)
         if folder is None:
             raise ValueError(f"{path}: no checkpoint found (expected {checkpoint.checkpoint_dir(path)}/step-…)")
         params, state, _, meta = checkpoint.load(folder)
-        config = meta.get("config", {})
-        info = {"source": folder, "image_size": config.get("image_size"), "step": meta.get("step")}
+        arrays = os.path.join(folder, checkpoint.ARRAYS)
+        params, state = model.check_parameters(params, state, arrays)
+        config = meta.get("config") if isinstance(meta.get("config"), dict) else {}
+        size = config.get("image_size")
+        where = f"{os.path.join(folder, checkpoint.META)}: config 'image_size'"
+        info = {"source": folder, "image_size": None if size is None else limits.image_size(size, where)}
+        info["step"] = meta.get("step")
     elif os.path.isfile(path):
         params, state = model.load(path)
         meta = model.read_metadata(path)
@@ -40,17 +46,23 @@ def load_weights(path: str):
         raise ValueError(f"{path}: no such weights file or folder")
     if "head" not in params:
         raise ValueError(f"{info['source']}: holds no viewpoint head (an encoder only, e.g. converted MoCo weights)")
+    if "encoder" not in params:
+        raise ValueError(f"{info['source']}: holds no encoder (a viewpoint head only)")
     info["arch"] = resnet.arch_of(params["encoder"])
     return params, state, info
 
 
 def _int_metadata(meta: dict, key: str, path) -> int | None:
+    """Metadata `key` of a weights file as a crop size (limits.image_size), or None when absent."""
+    from pcjax import limits
+
     if key not in meta:
         return None
     try:
-        return int(meta[key])
+        value = int(meta[key])
     except ValueError:
         raise ValueError(f"{path}: metadata {key!r} is not an integer: {meta[key]!r}") from None
+    return limits.image_size(value, f"{path}: metadata {key!r}")
 
 
 # ------------------------------------------------------------------------------------------------ predicting

@@ -34,7 +34,7 @@ def encoder_arch(encoder_params) -> str:
     for module in dict.fromkeys(BACKBONES.values()):
         try:
             arch = module.arch_of(encoder_params)
-        except (KeyError, TypeError):
+        except (KeyError, TypeError, IndexError, AttributeError):  # a tree of another shape (checked later)
             continue
         if arch is not None:
             return arch
@@ -88,14 +88,23 @@ def flatten(tree, prefix: str = "") -> dict:
     return flat
 
 
-def unflatten(flat: dict) -> dict:
-    """{dotted key: array} -> nested dict; inverse of flatten."""
+def unflatten(flat: dict, source: str = "tensors") -> dict:
+    """{dotted key: array} -> nested dict; inverse of flatten. ValueError naming `source` and the key for a layout
+    no tree has: a key with an empty part, or a key that is a tensor and also the group of others
+    (`params.encoder` beside `params.encoder.conv1.weight`)."""
     tree = {}
     for name, value in flat.items():
         node = tree
-        *parents, leaf = name.split(".")
-        for part in parents:
+        *parents, leaf = str(name).split(".")
+        if "" in (*parents, leaf):
+            raise ValueError(f"{source}: tensor name {name!r} has an empty part")
+        for depth, part in enumerate(parents):
             node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                group = ".".join(parents[: depth + 1])
+                raise ValueError(f"{source}: {group!r} is a tensor, and also the group of the tensor {name!r}")
+        if isinstance(node.get(leaf), dict):
+            raise ValueError(f"{source}: {name!r} is a tensor, and also a group of tensors ({name}.…)")
         node[leaf] = value
     return tree
 
@@ -152,10 +161,8 @@ def read_metadata(path) -> dict:
 def load(path):
     """Read a weights file written by save (or by `python -m convert`). Returns (params, state) of jnp arrays.
 
-    Checked before anything runs, each error naming the file and the first bad entry: top-level keys; the parts
-    (encoder and/or head, state only for parts with params); every entry of each part, key by key, shape by shape
-    and float or integer as the model's (encoder: the architecture its keys show, which must be the stored one;
-    head alone: the width of its first layer); finite floats. Floats are cast to the model's float32.
+    Checked before anything runs by `check_parameters`, each error naming the file and the first bad entry.
+    Floats are cast to the model's float32.
     """
     from safetensors.numpy import load_file
 
@@ -163,21 +170,44 @@ def load(path):
         flat = load_file(str(path))
     except Exception as err:  # safetensors raises several types for bad headers
         raise ValueError(f"{path}: not a readable safetensors weights file ({err})") from err
-    tree = unflatten(flat)
+    tree = unflatten(flat, str(path))
     unknown = sorted(set(tree) - {"params", "state"})
     if unknown or "params" not in tree:
         raise ValueError(f"{path}: expected top-level keys 'params' and 'state', found {sorted(tree)}")
-    params, state = tree["params"], tree.get("state", {})
+    return check_parameters(tree["params"], tree.get("state", {}), path, read_metadata(path).get("arch"))
+
+
+def check_parameters(params, state, source, stored_arch: str | None = None, *, cast: bool = True):
+    """The one check of a loaded (params, state), whatever held it: a weights file (`load`), a training checkpoint
+    folder (evaluation.load_weights), a converted torch file (convert). Raises ValueError naming `source` and the
+    first bad entry: params and state groups of tensors; the parts (encoder and/or head, state only for parts with
+    params); every entry of each part, key by key, shape by shape and float or integer as the model's (encoder:
+    the architecture its keys show, which must be `stored_arch` when given; head alone: the width of its first
+    layer); finite floats.
+
+    Returns (params, state) of the parts present (a part's absent state as {}), cast to the model's dtypes as jnp
+    arrays when `cast`, else as given.
+    """
+    for name, group in (("params", params), ("state", state)):
+        if not isinstance(group, dict):
+            raise ValueError(f"{source}: {name!r} is a tensor, expected a group of tensors ({name}.<part>.…)")
     for name, parts in (("params", params), ("state", state)):
         stray = sorted(set(parts) - {"encoder", "head"} if name == "params" else set(parts) - set(params))
         if stray:
-            raise ValueError(f"{path}: unexpected part {name}.{stray[0]} (expected encoder and/or head, with params)")
-    want = _expected(path, params, read_metadata(path).get("arch"))
+            raise ValueError(f"{source}: unexpected part {name}.{stray[0]} (expected encoder and/or head, with params)")
+        flat_part = next((part for part, value in parts.items() if not isinstance(value, dict)), None)
+        if flat_part is not None:
+            raise ValueError(f"{source}: {name}.{flat_part} is a tensor, expected a group of tensors")
+    if not params:
+        raise ValueError(f"{source}: no parameters (expected params.encoder.… and/or params.head.…)")
+    want = _expected(source, params, stored_arch)
     have = {"params": params, "state": {part: state.get(part, {}) for part in params}}
-    check_tree(flatten(have), flatten(want), str(path), exact_dtype=False)
+    check_tree(flatten(have), flatten(want), str(source), exact_dtype=False)
     for key, value in flatten(have).items():
         if np.issubdtype(value.dtype, np.floating) and not np.isfinite(value).all():
-            raise ValueError(f"{path}: {key} holds non-finite values (NaN or infinity)")
+            raise ValueError(f"{source}: {key} holds non-finite values (NaN or infinity)")
+    if not cast:
+        return have["params"], have["state"]
     as_model = lambda value, ref: jnp.asarray(value, dtype=ref.dtype)
     return jax.tree.map(as_model, have["params"], want["params"]), jax.tree.map(as_model, have["state"], want["state"])
 
@@ -194,8 +224,8 @@ def _expected(path, params, stored_arch) -> dict:
             raise ValueError(f"{path}: metadata says arch {stored_arch!r} but the encoder weights are {arch}")
         want_params, want_state = template(arch)
     else:
-        first = params["head"].get("compress", {}).get("0", {}).get("weight")
-        if first is None or np.ndim(first) != 2:
+        first = _get(params["head"], "compress", "0", "weight")
+        if first is None or isinstance(first, dict) or np.ndim(first) != 2:
             raise ValueError(f"{path}: params.head.compress.0.weight missing or not a matrix")
         head_params, head_state = jax.eval_shape(lambda: head.init(jax.random.key(0), int(np.shape(first)[0])))
         want_params, want_state = {"head": head_params}, {"head": head_state}
@@ -203,3 +233,12 @@ def _expected(path, params, stored_arch) -> dict:
         "params": {part: want_params[part] for part in params},
         "state": {part: want_state[part] for part in params},
     }
+
+
+def _get(tree, *keys):
+    """tree[k0][k1]… or None where a key is absent or a level is not a group."""
+    for key in keys:
+        if not isinstance(tree, dict) or key not in tree:
+            return None
+        tree = tree[key]
+    return tree

@@ -484,3 +484,41 @@ def test_a_broken_or_foreign_safetensors_file_is_never_called_a_torch_file(tmp_p
     assert main([str(foreign), str(tmp_path / "out.pth")]) == 2
     assert "foreign.safetensors: expected top-level keys 'params' and 'state'" in capsys.readouterr().err
     assert not list(tmp_path.glob("out.*"))
+
+
+# ------------------------------------------------------------------------------------------ what goes wrong
+
+
+def _one_line(err):
+    return err.count("\n") == 1 and err.startswith("error: ") and "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    ("tensors", "fragment"),
+    [
+        ({"params": np.zeros((), np.float32)}, "'params' is a tensor, expected a group of tensors"),  # TypeError
+        (  # an AttributeError traceback
+            {"params.encoder": np.zeros(3, np.float32), "params.encoder.conv1.weight": np.zeros(3, np.float32)},
+            "'params.encoder' is a tensor, and also the group of the tensor 'params.encoder.conv1.weight'",
+        ),
+        ({"params..conv1.weight": np.zeros(3, np.float32)}, "tensor name 'params..conv1.weight' has an empty part"),
+    ],
+)
+def test_crafted_safetensors_key_layouts_are_one_line(tmp_path, capsys, tensors, fragment):
+    from safetensors.numpy import save_file
+
+    path = tmp_path / "crafted.safetensors"
+    save_file(tensors, str(path))
+    assert main([str(path), str(tmp_path / "out.pth")]) == 2
+    err = capsys.readouterr().err
+    assert _one_line(err) and f"{path}: {fragment}" in err, err
+
+
+def test_a_torch_checkpoint_with_nan_weights_is_refused_by_the_same_check_as_weights_files(nets, tmp_path, capsys):
+    sd = {k: v.clone() for k, v in nets[0].state_dict().items()}
+    sd["layer2.0.conv1.weight"][0, 0, 0, 0] = float("nan")
+    torch.save(sd, tmp_path / "nan.pth")
+    assert main([str(tmp_path / "nan.pth"), str(tmp_path / "out.safetensors")]) == 2
+    err = capsys.readouterr().err
+    assert _one_line(err) and "params.encoder.layer2.0.conv1.weight holds non-finite values" in err, err
+    assert not (tmp_path / "out.safetensors").exists()

@@ -360,3 +360,100 @@ def test_mcap_option_runs_the_mcap_command(capsys, weights, tmp_path):
     args = ["--weights", str(weights), "--mcap", str(not_mcap), "--image-topic", "/cam", "--out", str(tmp_path / "o")]
     assert evaluate["main"](args) == 1
     assert "not an MCAP file" in capsys.readouterr().err and not (tmp_path / "o").exists()
+
+
+# ------------------------------------------------------------------- loaded trees, numbers, boxes, output paths
+
+
+def _checkpoint_folder(tmp_path, weights, change=None, config=None):
+    """A training checkpoint folder (arrays.safetensors + meta.json) holding `weights`' tensors, change(flat)
+    applied to the {dotted key: array} dict first."""
+    from safetensors.numpy import save_file
+
+    params, state = model.load(weights)
+    flat = {k: np.asarray(v) for k, v in model.flatten({"params": params, "state": state}).items()}
+    if change is not None:
+        change(flat)
+    folder = tmp_path / "run" / "checkpoints" / "step-000000005"
+    folder.mkdir(parents=True, exist_ok=True)
+    save_file(flat, str(folder / "arrays.safetensors"))
+    meta = {"step": 5, "config": {"image_size": SIZE, **(config or {})}}
+    (folder / "meta.json").write_text(json.dumps(meta))
+    return folder
+
+
+def _set(key, value):
+    def change(flat):
+        flat[key] = value
+
+    return change
+
+
+CHECKPOINT_FAULTS = [
+    (_set("params.head.fc_cls_azi.weight", np.zeros((200, 24), np.int32)), "fc_cls_azi.weight is int32[200, 24]"),
+    (lambda flat: flat.pop("params.head.fc_reg_ele.bias"), "missing ['params.head.fc_reg_ele.bias']"),
+    (_set("params.head.fc_cls_ele.bias", np.zeros(5, np.float32)), "fc_cls_ele.bias is float32[5], expected"),
+    (_set("state.head.compress.1.running_var", np.full(800, np.nan, np.float32)), "holds non-finite values"),
+    (_set("params", np.zeros((), np.float32)), "'params' is a tensor, and also the group of the tensor"),
+]
+
+
+@pytest.mark.parametrize(("change", "fragment"), CHECKPOINT_FAULTS)
+def test_a_checkpoint_folder_as_weights_gets_the_checks_of_a_weights_file(
+    capsys, weights, dataset, tmp_path, change, fragment
+):
+    folder = _checkpoint_folder(tmp_path, weights, change)
+    image = dataset / "images" / "000000.jpg"
+    code, _, err = run(capsys, "--weights", folder, "--images", image, "--out", tmp_path / "out")
+    one_line_error(code, err, f"{folder / 'arrays.safetensors'}: ", fragment)  # was silent, or a traceback
+    assert not (tmp_path / "out" / "viewpoints.csv").exists()
+
+
+def test_a_checkpoint_folder_that_is_sound_predicts_as_its_weights_file(capsys, weights, dataset, tmp_path):
+    image = dataset / "images" / "000000.jpg"
+    assert (
+        run(capsys, "--weights", _checkpoint_folder(tmp_path, weights), "--images", image, "--out", tmp_path / "a")[0]
+        == 0
+    )
+    assert run(capsys, "--weights", weights, "--images", image, "--out", tmp_path / "b")[0] == 0
+    assert (tmp_path / "a" / "viewpoints.csv").read_text() == (tmp_path / "b" / "viewpoints.csv").read_text()
+
+
+@pytest.mark.parametrize("size", ["-5", "8"])
+def test_an_image_size_out_of_range_in_weights_metadata_is_refused(capsys, weights, dataset, tmp_path, size):
+    path = tmp_path / "w.safetensors"
+    model.save(path, *model.load(weights), metadata={"image_size": size})  # -5: a traceback; 8: used silently
+    image = dataset / "images" / "000000.jpg"
+    code, _, err = run(capsys, "--weights", path, "--images", image, "--out", tmp_path / "out")
+    one_line_error(code, err, f"{path}: metadata 'image_size' must be >= 32, got {size}")
+    folder = _checkpoint_folder(tmp_path, weights, config={"image_size": int(size)})
+    code, _, err = run(capsys, "--weights", folder, "--images", image, "--out", tmp_path / "out")
+    one_line_error(code, err, f"{folder / 'meta.json'}: config 'image_size' must be >= 32, got {size}")
+
+
+def test_crafted_key_layouts_are_one_line_errors(capsys, dataset, tmp_path):
+    from safetensors.numpy import save_file
+
+    image = dataset / "images" / "000000.jpg"
+    layouts = {
+        "params": ({"params": np.zeros((), np.float32)}, "'params' is a tensor, expected a group of tensors"),
+        "both": (
+            {"params.encoder": np.zeros(3, np.float32), "params.encoder.conv1.weight": np.zeros(3, np.float32)},
+            "'params.encoder' is a tensor, and also the group of the tensor 'params.encoder.conv1.weight'",
+        ),
+        "part": ({"params.head": np.zeros(3, np.float32)}, "params.head is a tensor, expected a group of tensors"),
+    }
+    for name, (tensors, fragment) in layouts.items():
+        path = tmp_path / f"{name}.safetensors"
+        save_file(tensors, str(path))
+        code, _, err = run(capsys, "--weights", path, "--images", image, "--out", tmp_path / "out")
+        one_line_error(code, err, f"{path}: {fragment}")
+
+
+def test_a_validation_label_finite_only_in_float64_names_the_row(capsys, weights, dataset, tmp_path):
+    table = tables.read_table(dataset / "annotations.csv")
+    table["azimuth"][3] = 1e39
+    path = tmp_path / "huge.csv"
+    tables.write_table(path, table)
+    code, _, err = run(capsys, "--weights", weights, "--dataset", path, "--data-root", dataset, "--out", tmp_path / "o")
+    one_line_error(code, err, f"{path}: row 4 (line 5): column 'azimuth' is out of range")  # was after predicting

@@ -239,6 +239,18 @@ def test_a_missing_validation_image_is_refused_at_setup(dataset, tmp_path, capsy
     assert "images/absent.jpg' is missing or unreadable; --skip-bad leaves such rows out" in err
 
 
+def test_crafted_init_key_layouts_are_one_line_errors(dataset, tmp_path, capsys):
+    from safetensors.numpy import save_file
+
+    path = tmp_path / "crafted.safetensors"
+    save_file({"params": np.zeros((), np.float32)}, str(path))  # was "TypeError: iteration over a 0-d array"
+    table = str(dataset / "annotations.csv")
+    args = ["--dataset", table, "--bs", "4", "--init", str(path), "--out", str(tmp_path / "r")]
+    assert train["main"](args) == 1
+    err = capsys.readouterr().err
+    assert err == f"error: {path}: 'params' is a tensor, expected a group of tensors (params.<part>.…)\n"
+
+
 # ------------------------------------------------------------------------- the training loop, with a fake step
 
 METRICS = ("loss", "loss_angle", "loss_nce", "acc30", "grad_norm", "finite")
