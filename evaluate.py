@@ -98,14 +98,17 @@ def main(argv=None) -> int:
 
         return mcap_main(argv)
     args = parse_args(argv)
-    from pcjax import protocols
-
-    options = protocols.EvaluateOptions(**vars(args))
     try:
+        from pcjax import protocols
+
+        options = protocols.EvaluateOptions(**vars(args))
         return protocols.predict_images(options) if args.images else protocols.evaluate_dataset(options)
     except (ValueError, OSError, RuntimeError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:  # every output is written whole (temporary file, then rename) or not at all
+        print("error: SIGINT (Ctrl-C): stopped", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -7,10 +7,11 @@ up, then timed in alternating repetitions (pcjax, PyTorch, PyTorch variant, ...,
 both see the same machine conditions. Reported per row: the median time, the spread (min-max over repetitions)
 and the ratio pcjax/PyTorch in throughput (> 1: pcjax faster) as the median of the per-repetition ratios, with
 their min-max. Compile time (cold: an empty persistent-cache folder; warm: the same folder again) and peak RSS
-run in fresh interpreters (benchmarks/probe.py). --quick: the paper-size train step at B = 2, inference at B = 8
-and the warm compile (under 3 minutes on 2 cores once the cache is warm, about one cold compile more the first
-time); the full run adds B = 8, inference at B = 32, the small-size extras, bf16 rows, cold compile, peak RSS and
-the loader and convert benchmarks.
+run in fresh interpreters (benchmarks/probe.py). --quick: the paper-size train step at B = 2, inference at B = 8,
+the MoCo v2 pretraining step at B = 2 (ResNet-50, 224 px, K = 65536) and the warm compile (under 3 minutes on 2
+cores once the cache is warm, about two cold compiles more the first time); the full run adds B = 8, inference at
+B = 32, the small-size extras, bf16 rows, the MoCo v2 step at B = 8, cold compile, peak RSS and the loader and
+convert benchmarks.
 
 Timings are only worth reading on a quiet machine: the load average is printed with every figure.
 """
@@ -156,6 +157,23 @@ def inference_figure(arch, size, b, reps) -> dict:
             "load_before": load_before, "load_after": os.getloadavg()[0]}  # fmt: skip
 
 
+def moco_figure(arch, size, b, queue, reps) -> dict:
+    """pcjax's MoCo v2 step against the official step's semantics in PyTorch eager, same weights and views."""
+    from benchmarks import workloads as w
+
+    load_before = os.getloadavg()[0]
+    runs = {}
+    runs["pcjax"], compile_s = w.jax_moco_step(arch, size, b, queue, module=w.moco_models(arch, queue))
+    runs["torch eager"] = w.torch_moco_step(arch, size, b, queue, module=w.moco_models(arch, queue))
+    runs["torch eager"]()  # warm-up
+    times = alternate(runs, reps)
+    rows = pcjax_ratios(summarise(times, b, "torch eager", "images/s"), times)
+    _print_rows(f"MoCo v2 step, {arch} {size}px, B = {b} images (2 views), queue {queue}", rows, load_before)
+    return {"figure": "moco", "arch": arch, "size": size, "batch": b, "queue": queue, "rows": rows,
+            "first_call_s": {"pcjax": compile_s}, "load_before": load_before,
+            "load_after": os.getloadavg()[0]}  # fmt: skip
+
+
 def _probe(*args) -> dict:
     env = {**os.environ, "PYTHONPATH": ROOT + os.pathsep + os.environ.get("PYTHONPATH", "")}
     done = subprocess.run([sys.executable, "-m", "benchmarks.probe", *args], capture_output=True, text=True,
@@ -242,10 +260,10 @@ def markdown(report: dict) -> str:
         "| --- | --- | --- | --- |",
     ]
     for fig in report["figures"]:
-        if fig["figure"] in ("train", "inference"):
+        if fig["figure"] in ("train", "inference", "moco"):
             rows = {r["name"]: r for r in fig["rows"]}
             pc = rows["pcjax"]
-            what = "train step" if fig["figure"] == "train" else "inference"
+            what = {"train": "train step", "inference": "inference", "moco": "MoCo v2 step"}[fig["figure"]]
             unit = "originals/s" if fig["figure"] == "train" else "img/s"
             for name, r in rows.items():
                 if name.startswith("pcjax") and name != "pcjax":
@@ -301,6 +319,7 @@ def main(argv=None) -> int:
     if args.quick:
         figs.append(train_figure("resnet50", 224, 2, reps))
         figs.append(inference_figure("resnet50", 224, 8, reps))
+        figs.append(moco_figure("resnet50", 224, 2, 65536, reps))
         figs.append(compile_figure("resnet50", 224, 2, cold=False))
     else:
         for b in (2, 8):
@@ -309,6 +328,7 @@ def main(argv=None) -> int:
             figs.append(inference_figure("resnet50", 224, b, reps))
         for arch, size, b in (("resnet18", 32, 32), ("resnet18", 96, 16), ("resnet50", 96, 8)):
             figs.append(train_figure(arch, size, b, reps))
+        figs.append(moco_figure("resnet50", 224, 8, 65536, reps))
         figs.append(compile_figure("resnet50", 224, 8, cold=True))
         figs.append(rss_figure("resnet50", 224, 8))
         report["other"] = other_benchmarks(args.quick)

@@ -8,6 +8,12 @@ Inference: eval mode, encoder + head on B preprocessed crops. pcjax runs `pcjax.
 folded trees (`pcjax.fold.fold_model`, what `evaluate.py` does by default); PyTorch runs the same modules eagerly in
 NCHW, in channels_last, and as `torch.jit.freeze(torch.jit.trace(...))`.
 
+MoCo v2 step: one pretraining update on B images (two views each: the query encoder forward and backward, the
+momentum update and forward of the key encoder, the loss against a queue of K keys, SGD, the enqueue). pcjax runs
+`pcjax.moco.shared_pmap_step` (what `python -m pcjax.pretrain` runs, pmapped over the local devices); PyTorch runs
+tests/support/torch_moco.py's `moco_step`, the official step's semantics, with shuffle-BN over as many simulated
+devices as JAX has.
+
 Every builder returns a zero-argument callable that runs one repetition to completion (results synchronised).
 """
 
@@ -190,4 +196,72 @@ def torch_inference(arch: str, size: int, b: int, *, mode: str = "eager", models
 
     for _ in range(2 if mode == "jit.freeze" else 1):  # the TorchScript executor optimises on its first calls
         run()
+    return run
+
+
+# ---------------------------------------------------------------------------------------------- MoCo v2 step
+
+
+def moco_models(arch: str, queue: int, seed: int = 0, dim: int = 128):
+    """A torch MoCo module (tests/support/torch_moco.py) with seeded random weights, queue and pointer."""
+    import torch
+
+    from tests.support.torch_moco import MoCo, randomize_moco_
+
+    torch.set_num_threads(os.cpu_count() or 1)
+    return randomize_moco_(MoCo(arch, dim=dim, K=queue), seed)
+
+
+def moco_views(b: int, size: int, seed: int = 0):
+    """(query, key) (b, S, S, 3) float32 views."""
+    rng = np.random.default_rng(seed)
+    return tuple(rng.normal(size=(b, size, size, 3)).astype(np.float32) for _ in range(2))
+
+
+def jax_moco_step(arch: str, size: int, b: int, queue: int, module=None):
+    """(run, compile_seconds): run() takes one pcjax MoCo v2 step on a fixed device batch."""
+    import time
+
+    import jax
+
+    from pcjax import moco
+    from pcjax import train_step as ts
+    from tests.support.torch_moco import moco_trees
+
+    devices = jax.local_devices()
+    params, state = moco_trees(module if module is not None else moco_models(arch, queue))
+    step = moco.shared_pmap_step(moco.SGD_MOMENTUM, moco.WEIGHT_DECAY, moco.StepConfig())
+    optimizer = moco.sgd(moco.default_lr(b), 100, 200)
+    carry = [ts.replicate((params, state, optimizer.init(params["encoder_q"])), devices)]
+    batch = ts.shard(moco.device_batch(*moco_views(b, size), len(devices)), devices)
+    key = ts.replicate(moco.step_key(0, 0), devices)
+
+    def run():
+        *out, metrics = step(*carry[0], batch, key)
+        carry[0] = out
+        jax.block_until_ready(metrics)
+
+    start = time.perf_counter()
+    run()
+    return run, time.perf_counter() - start
+
+
+def torch_moco_step(arch: str, size: int, b: int, queue: int, module=None):
+    """run() takes one step of the official MoCo v2 step in PyTorch (eager), shuffle-BN over as many simulated
+    devices as JAX has local devices."""
+    import jax
+    import torch
+
+    from pcjax import moco
+    from tests.support.torch_moco import moco_sgd, moco_step, nchw
+
+    module = module if module is not None else moco_models(arch, queue)
+    optimizer = moco_sgd(module, moco.default_lr(b))
+    query, key = (nchw(x) for x in moco_views(b, size))
+    perm = torch.randperm(b, generator=torch.Generator().manual_seed(0))
+    devices = jax.local_device_count()
+
+    def run():
+        moco_step(module, optimizer, query, key, perm, devices=devices)  # ends with .item(): synchronised
+
     return run

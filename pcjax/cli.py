@@ -58,8 +58,8 @@ def check_outputs_apart(outputs, inputs) -> None:
     """Refuse an output path that is an input path, before any work: ValueError naming both.
 
     outputs, inputs: iterables of (label, path) (label: the option, e.g. "--out"); None paths are skipped. Paths
-    compare after resolving symlinks; an output folder given with a trailing os.sep (one that is replaced or
-    emptied, e.g. a run's checkpoints/) also covers every input inside it."""
+    compare after resolving symlinks (and as the same file: hard links); an output folder given with a trailing
+    os.sep (one that is replaced or emptied, e.g. a run's checkpoints/) also covers every input inside it."""
     resolved = [(label, path, os.path.realpath(path)) for label, path in inputs if path is not None]
     for out_label, out in outputs:
         if out is None:
@@ -67,6 +67,9 @@ def check_outputs_apart(outputs, inputs) -> None:
         target = os.path.realpath(out)
         folder = out.endswith(os.sep)
         for in_label, path, source in resolved:
-            if source == target or (folder and source.startswith(target.rstrip(os.sep) + os.sep)):
-                where = "is" if source == target else "holds"
+            same = source == target or (
+                os.path.exists(source) and os.path.exists(target) and os.path.samefile(source, target)
+            )
+            if same or (folder and source.startswith(target.rstrip(os.sep) + os.sep)):
+                where = "is" if same else "holds"
                 raise ValueError(f"{out_label} {out} {where} the input {in_label} {path}: choose another output")

@@ -10,7 +10,7 @@ import cv2
 import jax
 import numpy as np
 
-from pcjax import model
+from pcjax import limits, model
 from pcjax.data import augment, preprocess_crop
 from pcjax.pose import bin_confidences, decode_bins, flip_angles
 
@@ -62,18 +62,12 @@ def whole_image_box(image) -> tuple:
 
 
 def check_boxes(boxes, image_shape, where: str = "boxes"):
-    """(K, 4) float64 boxes (left, upper, right, lower) -> the same array; ValueError naming the first bad one
-    (not finite, empty, or not overlapping the image)."""
+    """(K, 4) boxes (left, upper, right, lower) -> the boxes clipped to the image, (K, 4) float64; ValueError naming
+    the first bad one (limits.check_box: not finite, empty, not overlapping the image, or more than
+    limits.MAX_BOX_AREA_RATIO times its area)."""
     boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
-    height, width = image_shape[:2]
-    for k, (left, upper, right, lower) in enumerate(boxes):
-        if not np.isfinite([left, upper, right, lower]).all():
-            raise ValueError(f"{where}[{k}]: box {boxes[k].tolist()} is not finite")
-        if right <= left or lower <= upper:
-            raise ValueError(f"{where}[{k}]: box {boxes[k].tolist()} is empty (right <= left or lower <= upper)")
-        if right <= 0 or lower <= 0 or left >= width or upper >= height:
-            raise ValueError(f"{where}[{k}]: box {boxes[k].tolist()} lies outside the {width}x{height} image")
-    return boxes
+    clipped = [limits.check_box(box, image_shape, f"{where}[{k}]") for k, box in enumerate(boxes)]
+    return np.array(clipped, np.float64).reshape(-1, 4)
 
 
 def predict_crops(params, state, crops, *, batch_size: int = 32):
@@ -111,11 +105,11 @@ def predict_objects(
 ):
     """Viewpoints of the objects of one image.
 
-    image_rgb_uint8: (H, W, 3) RGB. boxes: (K, 4) (left, upper, right, lower) pixels, right/lower exclusive; None:
-    the whole image is one object. flip_aggregation: also predict on each crop's mirror and keep the more
-    confident azimuth (`aggregate_flip`). Returns {"boxes": (K, 4), "angles": (K, 3) degrees (azimuth,
-    elevation, in-plane; dataset convention), "confidence": (K, 3) softmax probability of each chosen bin,
-    "mirrored": (K,) bool, True where the mirror's prediction was kept}.
+    image_rgb_uint8: (H, W, 3) RGB. boxes: (K, 4) (left, upper, right, lower) pixels, right/lower exclusive, clipped
+    to the image (`check_boxes`); None: the whole image is one object. flip_aggregation: also predict on each crop's
+    mirror and keep the more confident azimuth (`aggregate_flip`). Returns {"boxes": (K, 4) as cropped, "angles":
+    (K, 3) degrees (azimuth, elevation, in-plane; dataset convention), "confidence": (K, 3) softmax probability of
+    each chosen bin, "mirrored": (K,) bool, True where the mirror's prediction was kept}.
     """
     image = np.asarray(image_rgb_uint8)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:

@@ -59,8 +59,25 @@ def check_box(box, image_hw, what: str, *, max_area_ratio: float = MAX_BOX_AREA_
         raise ValueError(f"{what}: box {shown} is empty (right <= left or lower <= upper)")
     if right <= 0 or lower <= 0 or left >= width or upper >= height:
         raise ValueError(f"{what}: box {shown} lies outside the {width}x{height} image")
+    check_box_area(box, image_hw, what, max_area_ratio=max_area_ratio)
+    return clip_box(box, image_hw)
+
+
+def check_box_area(box, image_hw, what: str, *, max_area_ratio: float = MAX_BOX_AREA_RATIO) -> None:
+    """ValueError naming `what` when a (left, upper, right, lower) box is more than `max_area_ratio` times the
+    area of its image (height, width)."""
+    left, upper, right, lower = (float(v) for v in np.asarray(box, np.float64).reshape(4))
+    height, width = (int(v) for v in image_hw[:2])
     if (right - left) * (lower - upper) > max_area_ratio * width * height:
+        shown = [left, upper, right, lower]
         raise ValueError(
             f"{what}: box {shown} is more than {max_area_ratio:g} times the area of the {width}x{height} image"
         )
-    return np.array([max(left, 0.0), max(upper, 0.0), min(right, float(width)), min(lower, float(height))])
+
+
+def clip_box(box, image_hw):
+    """(left, upper, right, lower) -> the part inside an image (height, width), (4,) float64 (what is cropped:
+    outside the image there is only black, and a huge box would allocate it all)."""
+    left, upper, right, lower = (float(v) for v in np.asarray(box, np.float64).reshape(4))
+    height, width = (float(v) for v in image_hw[:2])
+    return np.array([max(left, 0.0), max(upper, 0.0), min(right, width), min(lower, height)])

@@ -45,6 +45,19 @@ def default_out(weights: str, dataset: str, split: str, flip: bool = False, boxe
     return os.path.join(folder, name)
 
 
+DATASET_OUTPUTS = ("eval.json", "report.md", "predictions.csv", "eval.png", "azimuth_errors.png")
+DATASET_OUTPUTS += ("error_vs_azimuth.png", "tsne.png")
+IMAGE_OUTPUTS = ("viewpoints.csv", "viewpoints.json")
+
+
+def check_outputs_apart(out: str, names, inputs) -> None:
+    """ValueError before any work when a file evaluate writes (OUT/name for each of `names`) is one of `inputs`
+    ((option, path) pairs), symlinks resolved (pcjax.cli.check_outputs_apart)."""
+    from pcjax.cli import check_outputs_apart
+
+    check_outputs_apart([("output", os.path.join(out, name)) for name in names], inputs)
+
+
 def prepare_out(out: str) -> None:
     """Create the output folder and check that files can be written there, before any long work."""
     import tempfile
@@ -116,15 +129,21 @@ def leave_out_bad_rows(args, rows, root, table_path):
     return tables.rows_take(rows, ~(outside | unreadable)), left_out
 
 
-def match_detections(args, table, rows):
+def match_detections(args, table, rows, root):
     """--boxes: each object's detection (pcjax.detections.match_objects); detections are looked up in the whole
-    table, so one of an image the table lacks is an error."""
-    from pcjax import detections
+    table, so one of an image the table lacks is an error, and so is a box more than limits.MAX_BOX_AREA_RATIO
+    times its image's area (from the image header; crops are clipped to the image)."""
+    from pcjax import detections, limits
     from pcjax.data import table as tables
 
     found = detections.read_detections(args.boxes)
     images = detections.resolve_images(found, table["im_path"], table["im_name"], path=args.boxes)
     kept = [(d, image) for d, image in zip(found, images, strict=True) if d["score"] >= args.min_score]
+    sizes = {}
+    for d, image in kept:
+        size = sizes.setdefault(image, tables.image_size(os.path.join(root, image)))
+        if size is not None:  # unreadable images are reported (or left out) by leave_out_bad_rows
+            limits.check_box_area(d["box"], size, f"{args.boxes}: entry {d['entry']} (image {image!r})")
     by_image = detections.group_by_image([d for d, _ in kept], [image for _, image in kept])
     return detections.match_objects(tables.boxes_of(rows), rows["im_path"], by_image)
 
@@ -138,6 +157,9 @@ def evaluate_dataset(args: EvaluateOptions, say=print) -> int:
 
     # every input read and every output prepared before the long work
     entry, table_path, root = datasets.resolve(args.dataset, args.data_root)
+    out = args.out or default_out(args.weights, args.dataset, args.split, args.flip_aggregation, args.boxes)
+    inputs = [("--dataset", table_path), ("--weights", args.weights), ("--boxes", args.boxes)]
+    check_outputs_apart(out, DATASET_OUTPUTS, [*inputs, ("--paper-tables", args.paper_tables)])
     paper = evaluation.read_paper_tables(args.paper_tables, entry.paper_key)
     if args.tsne:
         check_tsne()
@@ -145,10 +167,9 @@ def evaluate_dataset(args: EvaluateOptions, say=print) -> int:
     rows = select_rows(args, entry, table, table_path)
     params, state, info = evaluation.load_weights(args.weights)
     image_size = args.image_size or info.get("image_size") or 224
-    out = args.out or default_out(args.weights, args.dataset, args.split, args.flip_aggregation, args.boxes)
     prepare_out(out)
     rows, left_out = leave_out_bad_rows(args, rows, root, table_path)
-    matches = match_detections(args, table, rows) if args.boxes else None
+    matches = match_detections(args, table, rows, root) if args.boxes else None
     order = datasets.class_order(entry, table)
     thresholds = sorted({30.0, *args.thresholds})
     say(
@@ -285,11 +306,17 @@ def predict_images(args: EvaluateOptions, say=print) -> int:
     from pcjax.data import table as tables
     from pcjax.files import atomic_write_bytes, atomic_write_json
 
+    out = args.out or "viewpoints"
+    names = set()  # one drawing per image, named after it (-2, -3, … for repeated names)
+    pngs = [
+        unique_name(os.path.splitext(os.path.basename(path))[0] + "_viewpoint", names) + ".png" for path in args.images
+    ]
+    inputs = [("--weights", args.weights), ("--boxes", args.boxes), *(("--images", path) for path in args.images)]
+    check_outputs_apart(out, [*IMAGE_OUTPUTS, *pngs], inputs)
     params, state, info = evaluation.load_weights(args.weights)
     if not args.no_fold:
         params, state = fold.fold_model(params, state)
     image_size = args.image_size or info.get("image_size") or 224
-    out = args.out or "viewpoints"
     prepare_out(out)
     bad = [path for path in args.images if tables.image_size(path) is None]
     if bad and not args.skip_bad:
@@ -301,8 +328,8 @@ def predict_images(args: EvaluateOptions, say=print) -> int:
         kept = [(d, image) for d, image in zip(found, images, strict=True) if d["score"] >= args.min_score]
         by_image = detections.group_by_image([d for d, _ in kept], [image for _, image in kept])
 
-    records, names = [], set()
-    for path in args.images:
+    records = []
+    for path, png in zip(args.images, pngs, strict=True):
         if path in bad:
             continue
         try:
@@ -326,7 +353,6 @@ def predict_images(args: EvaluateOptions, say=print) -> int:
             flip_aggregation=args.flip_aggregation,
         )
         drawn = drawing.draw_viewpoints(image, got["boxes"], got["angles"])
-        png = unique_name(os.path.splitext(os.path.basename(path))[0] + "_viewpoint", names) + ".png"
         atomic_write_bytes(os.path.join(out, png), encode_png(drawn))
         for k in range(len(got["boxes"])):
             record = image_record(path, k, got, png)

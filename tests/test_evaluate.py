@@ -450,6 +450,30 @@ def test_crafted_key_layouts_are_one_line_errors(capsys, dataset, tmp_path):
         one_line_error(code, err, f"{path}: {fragment}")
 
 
+def test_a_huge_box_is_refused_and_a_box_over_the_edge_is_clipped(capsys, weights, dataset, tmp_path):
+    image_path = dataset / "images" / "000000.jpg"  # 48 x 48
+    detections = tmp_path / "dets.json"
+    detections.write_text(json.dumps([{"file_name": "000000.jpg", "bbox": [0, 0, 1e9, 1e9], "score": 1.0}]))
+    args = ["--weights", weights, "--images", image_path, "--boxes", detections, "--out", tmp_path / "out"]
+    code, _, err = run(capsys, *args)  # was an attempt to allocate 2.6 EiB
+    one_line_error(code, err, "is more than 4 times the area of the 48x48 image")
+
+    detections.write_text(json.dumps([{"file_name": "000000.jpg", "bbox": [-20, 10, 80, 30], "score": 1.0}]))
+    assert run(capsys, *args)[0] == 0
+    got = read_csv(tmp_path / "out" / "viewpoints.csv")
+    assert [float(got[k][0]) for k in ("left", "upper", "right", "lower")] == [0.0, 10.0, 48.0, 40.0]
+    image = cv2.cvtColor(cv2.imread(str(image_path)), cv2.COLOR_BGR2RGB)
+    want = np.asarray(model.predict(*model.load(weights), preprocess_crop(image, (0, 10, 48, 40), size=SIZE)[None]))
+    np.testing.assert_allclose([float(got["azimuth"][0]), float(got["elevation"][0])], want[0, :2], atol=1e-3)
+
+
+def test_a_huge_detection_on_a_dataset_is_refused_before_predicting(capsys, weights, dataset, tmp_path):
+    path = tmp_path / "dets.json"
+    path.write_text(json.dumps([{"file_name": "images/000000.jpg", "bbox": [0, 0, 40000, 40000], "score": 1.0}]))
+    code, _, err = run_eval(capsys, weights, dataset, tmp_path / "out", "--boxes", path)
+    one_line_error(code, err, f"{path}: entry 0 (image 'images/000000.jpg'): box", "times the area of the 48x48")
+
+
 def test_a_validation_label_finite_only_in_float64_names_the_row(capsys, weights, dataset, tmp_path):
     table = tables.read_table(dataset / "annotations.csv")
     table["azimuth"][3] = 1e39
@@ -457,3 +481,32 @@ def test_a_validation_label_finite_only_in_float64_names_the_row(capsys, weights
     tables.write_table(path, table)
     code, _, err = run(capsys, "--weights", weights, "--dataset", path, "--data-root", dataset, "--out", tmp_path / "o")
     one_line_error(code, err, f"{path}: row 4 (line 5): column 'azimuth' is out of range")  # was after predicting
+
+
+def test_an_output_that_is_an_input_is_refused_before_any_work(capsys, weights, dataset, tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    photo = out / "photo_viewpoint.png"  # the drawing of photo.png would replace it
+    shutil.copy(dataset / "images" / "000000.jpg", photo)
+    shutil.copy(dataset / "images" / "000001.jpg", tmp_path / "photo.png")
+    before = photo.read_bytes()
+    args = ["--weights", weights, "--images", tmp_path / "photo.png", photo, "--out", out]
+    code, _, err = run(capsys, *args)
+    one_line_error(code, err, f"{photo} is the input --images {photo}")
+    assert photo.read_bytes() == before and not (out / "viewpoints.csv").exists()
+
+    link = tmp_path / "dets.json"
+    link.symlink_to(out / "eval.json")  # resolved: the report would overwrite the detections
+    (out / "eval.json").write_text("[]")
+    code, _, err = run_eval(capsys, weights, dataset, out, "--boxes", link)
+    one_line_error(code, err, f"{out / 'eval.json'} is the input --boxes {link}")
+    assert (out / "eval.json").read_text() == "[]"
+
+
+def test_ctrl_c_during_evaluate_is_one_line_and_exit_130(capsys, weights, dataset, tmp_path, monkeypatch):
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(protocols, "predict_images", interrupted)
+    code, _, err = run(capsys, "--weights", weights, "--images", dataset / "images" / "000000.jpg")
+    assert code == 130 and err == "error: SIGINT (Ctrl-C): stopped\n"  # was a 19-line traceback

@@ -14,6 +14,7 @@ import os
 import cv2
 import numpy as np
 
+from pcjax import limits
 from pcjax.data import augment
 from pcjax.data import table as tables
 from pcjax.pose import pose_views
@@ -243,8 +244,9 @@ def eval_batches(table, data_root, *, batch_size, image_size=224, flip=False, wo
     """Evaluation batches in table order (last one smaller) -> BatchIterator of dicts.
 
     "images": (b, S, S, 3) float32, crops of the ground-truth boxes (or of `boxes`, (N, 4) left, upper, right,
-    lower, e.g. a detector's) resized-and-padded and normalised (`augment.preprocess_crop`); with flip,
-    "images_flipped": the horizontally flipped crops, flipped before resize-and-pad as the reference;
+    lower, e.g. a detector's, clipped to the image: limits.clip_box) resized-and-padded and normalised
+    (`augment.preprocess_crop`); with flip, "images_flipped": the horizontally flipped crops, flipped before
+    resize-and-pad as the reference;
     "angles": (b, 3) float32 ground-truth degrees; "index": (b,) int64 table rows. Bad images raise BadImageError.
     """
     num_rows = tables.num_rows(table)
@@ -263,7 +265,9 @@ def eval_batches(table, data_root, *, batch_size, image_size=224, flip=False, wo
         return arrays
 
     def fill(arrays, j, row):
-        region = augment.crop(load_image(paths[row]), crop_boxes[row])
+        image = load_image(paths[row])
+        box = crop_boxes[row] if boxes is None else limits.clip_box(crop_boxes[row], image.shape)
+        region = augment.crop(image, box)
         augment.normalize(augment.resize_pad(region, image_size), out=arrays["images"][j])
         if flip:
             augment.normalize(augment.resize_pad(cv2.flip(region, 1), image_size), out=arrays["images_flipped"][j])

@@ -90,14 +90,15 @@ def moco_step(moco: MoCo, optimizer, im_q, im_k, perm, *, devices: int = 1, lr: 
     with torch.no_grad():
         for q, k in zip(moco.encoder_q.parameters(), moco.encoder_k.parameters(), strict=True):
             k.data = k.data * moco.m + q.data * (1.0 - moco.m)
-    start_q, start_k = _bn_buffers(moco.encoder_q), _bn_buffers(moco.encoder_k)
+    several = devices > 1  # one device needs no buffer bookkeeping (and the benchmark should not pay for it)
+    start_q, start_k = (_bn_buffers(moco.encoder_q), _bn_buffers(moco.encoder_k)) if several else ({}, {})
 
     with torch.no_grad():
         shuffled, chunks, kept_k = im_k[perm], [], None
         for r in range(devices):
             _load_buffers(moco.encoder_k, start_k)
             chunks.append(moco.encode(moco.encoder_k, shuffled[r * b : (r + 1) * b]))
-            kept_k = kept_k or _bn_buffers(moco.encoder_k)
+            kept_k = kept_k or (_bn_buffers(moco.encoder_k) if several else {})
         keys = torch.cat(chunks)[torch.argsort(perm)]
         _load_buffers(moco.encoder_k, kept_k)
 
@@ -111,7 +112,7 @@ def moco_step(moco: MoCo, optimizer, im_q, im_k, perm, *, devices: int = 1, lr: 
         target = torch.zeros(b, dtype=torch.long)
         loss = loss + F.cross_entropy(logits, target) / devices
         logits_all.append(logits.detach())
-        kept_q = kept_q or _bn_buffers(moco.encoder_q)
+        kept_q = kept_q or (_bn_buffers(moco.encoder_q) if several else {})
     _load_buffers(moco.encoder_q, kept_q)
     optimizer.zero_grad()
     loss.backward()
