@@ -32,6 +32,7 @@ _MODULES = (
     "geometry",
     "pose",
     "losses",
+    "moco",
     "metrics",
     "data",
     "train_step",
