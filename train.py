@@ -122,6 +122,7 @@ def main(argv=None) -> int:
     init_distributed(args)
     import jax
 
+    from pcjax import onednn
     from pcjax.runlog import RunLog, format_duration
 
     try:
@@ -147,6 +148,9 @@ def main(argv=None) -> int:
         return 3
     except (ValueError, FileExistsError, OSError) as error:
         log.error(str(error))
+        return 1
+    except onednn.OneDNNUnavailable as error:  # PCJAX_ONEDNN=1 where the extension cannot be built or loaded
+        log.error(f"{onednn.ENV_MODE}=1 requires oneDNN: {error}; {onednn.ENV_MODE}=auto uses XLA's convolutions")
         return 1
     except (training.Interrupted, KeyboardInterrupt) as stop:  # KeyboardInterrupt: before the handlers are in place
         from pcjax import checkpoint

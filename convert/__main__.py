@@ -3,14 +3,15 @@
 A torch checkpoint SRC (MoCo v1/v2, PoseContrast's re-saved MoCo, torchvision, PoseContrast ckpt.pth) becomes a
 pcjax safetensors weights file DST; a pcjax weights file SRC becomes a torch checkpoint DST (net_feat/net_vp
 when it has a head, else a torchvision-style ResNet state_dict). The direction is read off SRC's content.
-Exit status: 0 done, 1 --verify found a difference above tolerance, 2 the input could not be converted.
+Exit status: 0 done, 1 --verify found a difference above tolerance, 2 the input could not be converted (or
+verified: PCJAX_ONEDNN=1 where oneDNN cannot be built), or DST is SRC.
 """
 
 import os
 import sys
 import time
 
-from pcjax.cli import OneLineParser, int_at_least
+from pcjax.cli import OneLineParser, check_outputs_apart, int_at_least
 
 VERIFY_TOLERANCE = 1e-4
 
@@ -98,6 +99,10 @@ def main(argv=None) -> int:
     if not reverse and not args.dst.endswith(".safetensors"):
         parser.error(f"{args.src} is read as a torch checkpoint, so DST must be a .safetensors file name")
     try:
+        check_outputs_apart([("DST", args.dst)], [("SRC", args.src)])
+    except ValueError as err:
+        parser.error(str(err))
+    try:
         params, state, torch_parts = (_to_torch if reverse else _to_weights)(args, start)
     except ConversionError as err:
         print(f"error: {err}", file=sys.stderr)
@@ -108,8 +113,13 @@ def main(argv=None) -> int:
     if not args.verify:
         return 0
     from convert.verify import compare
+    from pcjax.onednn import OneDNNUnavailable
 
-    diffs = compare(params, state, torch_parts, batch=args.verify_batch, size=args.verify_size)
+    try:
+        diffs = compare(params, state, torch_parts, batch=args.verify_batch, size=args.verify_size)
+    except (OneDNNUnavailable, ValueError) as err:  # ValueError: a PCJAX_ONEDNN value that is not a mode
+        print(f"error: --verify: {err} (wrote {args.dst}; verify again with PCJAX_ONEDNN=auto)", file=sys.stderr)
+        return 2
     shown = ", ".join(f"{name} {value:.2e}" for name, value in diffs.items())
     ok = max(diffs.values()) <= VERIFY_TOLERANCE
     print(

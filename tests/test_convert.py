@@ -522,3 +522,25 @@ def test_a_torch_checkpoint_with_nan_weights_is_refused_by_the_same_check_as_wei
     err = capsys.readouterr().err
     assert _one_line(err) and "params.encoder.layer2.0.conv1.weight holds non-finite values" in err, err
     assert not (tmp_path / "out.safetensors").exists()
+
+
+def test_a_destination_that_is_the_source_is_refused(files, tmp_path, capsys):
+    link = tmp_path / "same.safetensors"
+    link.symlink_to(files["torchvision"])
+    before = files["torchvision"].read_bytes()
+    with pytest.raises(SystemExit) as info:
+        main([str(files["torchvision"]), str(link)])
+    err = capsys.readouterr().err
+    assert info.value.code == 2 and _one_line(err) and f"DST {link} is the input SRC {files['torchvision']}" in err
+    assert files["torchvision"].read_bytes() == before and link.is_symlink()
+
+
+def test_verify_where_onednn_is_required_but_cannot_be_built_is_one_line(files, tmp_path):
+    env = {**os.environ, "PCJAX_ONEDNN": "1", "CXX": str(tmp_path / "no-compiler"), "XDG_CACHE_HOME": str(tmp_path)}
+    out = tmp_path / "v.safetensors"
+    command = [sys.executable, "-m", "convert", str(files["posecontrast"]), str(out), "--verify", "--verify-size", "32"]
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    run = subprocess.run(command, cwd=root, env=env, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 2 and _one_line(run.stderr), run.stderr  # was a 70-line traceback
+    assert "--verify: cannot run the compiler" in run.stderr and "PCJAX_ONEDNN=auto" in run.stderr
+    assert out.exists()  # the conversion itself is done

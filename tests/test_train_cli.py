@@ -362,3 +362,13 @@ def test_paper_figures_sit_beside_ours():
     assert bus.split() == ["bus", "1.000", "4.0", "|", "0.97", "2.8"]
     assert next(line for line in lines if line.startswith("global")).split()[-2:] == ["-", "-"]
     assert evaluation.paper_rows(paper, None) == {}
+
+
+@pytest.mark.slow
+def test_onednn_required_but_not_buildable_is_one_line_and_exit_1(dataset, env, tmp_path):
+    out, log = tmp_path / "run", tmp_path / "console.log"
+    no_compiler = {"PCJAX_ONEDNN": "1", "CXX": str(tmp_path / "no-compiler"), "XDG_CACHE_HOME": str(tmp_path)}
+    process = launch(["--data-root", dataset, *TINY, "--out", str(out)], {**env, **no_compiler}, log)
+    assert process.wait(timeout=600) == 1, log.read_text()  # was a 70-line traceback
+    errors = [line for line in log.read_text().splitlines() if "error" in line.lower() or "Traceback" in line]
+    assert len(errors) == 1 and errors[0].startswith("error: PCJAX_ONEDNN=1 requires oneDNN: cannot run the compiler")
