@@ -2,6 +2,7 @@
 ray caster on their meshes, the symmetry measure, the base/novel split and the dataset entry."""
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -9,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pcjax import datasets, euler_to_matrix
-from pcjax.data import procedural
+from pcjax.data import procedural, synthetic
 from pcjax.data import render as rendering
 from pcjax.data import table as tables
 from tests.support.examples import examples
@@ -173,12 +174,25 @@ def test_split_keeps_novel_classes_and_held_out_instances_out_of_training(datase
 
 def test_dataset_rows_describe_their_images(dataset):
     root, table = dataset
-    sample = procedural.scene_sampler(KEPT)
-    from pcjax.data import synthetic
-
+    source = procedural.scene_source(KEPT)
     for k in (0, 17, 101):
-        image, box, scene = synthetic.render_sample(0, k, 48, sample)
+        image, box, scene = synthetic.render_sample(0, k, 48, source)
         assert table["cls_name"][k] == scene["shape"] and table["cad_index"][k] == str(scene["variant"] + 1)
         np.testing.assert_allclose(tables.angles_of(table)[k], scene["angles"])
         assert tuple(tables.boxes_of(table)[k].astype(int)) == box
         assert (root / table["im_path"][k]).is_file()
+
+
+def test_worker_processes_give_the_same_classes_and_bytes(dataset, tmp_path):
+    root, _ = dataset
+    kept, rejected = procedural.generate.__wrapped__(0, CLASSES, 2)
+    assert [c.template for c in kept] == [c.template for c in KEPT] and rejected == REJECTED
+    assert [c.symmetry for c in kept] == [c.symmetry for c in KEPT]
+    seen = []
+    path = procedural.build_dataset(
+        tmp_path / "parallel", images=160, classes=CLASSES, size=48, workers=2, progress=lambda d, t: seen.append(d)
+    )
+    assert (tmp_path / "parallel" / "annotations.csv").read_bytes() == (root / "annotations.csv").read_bytes()
+    for name in sorted(os.listdir(root / "images"))[::23]:
+        assert (tmp_path / "parallel" / "images" / name).read_bytes() == (root / "images" / name).read_bytes()
+    assert seen[-1] == 160 and path.endswith("annotations.csv")

@@ -331,10 +331,10 @@ def test_existing_output_is_refused_unless_overwrite(tmp_path):
 def test_failure_leaves_no_partial_output(tmp_path, monkeypatch):
     real = synthetic.render_sample
 
-    def failing(seed, index, size):
+    def failing(seed, index, size, *source):
         if index == 3:
             raise RuntimeError("disk on fire")
-        return real(seed, index, size)
+        return real(seed, index, size, *source)
 
     monkeypatch.setattr(synthetic, "render_sample", failing)
     with pytest.raises(RuntimeError, match="disk on fire"):

@@ -18,8 +18,10 @@ Classes whose renderings are nearly unchanged by a rotation (`SYMMETRY_ROTATIONS
 measured by `symmetry_score`; `catalogue(seed, classes)` returns the kept classes with their scores.
 """
 
+import dataclasses
 import functools
 import math
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -346,14 +348,35 @@ def is_novel(name: str) -> bool:
     return name.startswith("n")
 
 
+def _score(template: Template, index: int) -> dict:
+    """Symmetry scores of a candidate template's instance 0 (a worker's task)."""
+    return symmetry_score(instance_mesh(template, 0), seed=index)
+
+
+def _map(function, tasks, workers: int) -> list:
+    """[function(*task)] in order, in `workers` spawned processes when workers > 1."""
+    if workers <= 1 or len(tasks) <= 1:
+        return [function(*task) for task in tasks]
+    import multiprocessing
+
+    with multiprocessing.get_context("spawn").Pool(min(workers, len(tasks))) as pool:
+        return pool.starmap(function, tasks)
+
+
+def default_workers() -> int:
+    """Processes for generating and rendering: the CPUs this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 @functools.cache
-def generate(seed: int = DEFAULT_SEED, classes: int = DEFAULT_CLASSES):
+def generate(seed: int = DEFAULT_SEED, classes: int = DEFAULT_CLASSES, workers: int = 1):
     """`classes` procedural classes of seed `seed` -> (tuple of ProceduralClass named by `class_names`, number of
     rejected candidate templates).
 
-    Candidates are drawn until `classes` are kept; a candidate is rejected when its structure (the five kinds)
-    repeats a kept class's or when its symmetry score (the minimum over SYMMETRY_ROTATIONS) is below
-    MIN_SYMMETRY_SCORE."""
+    Candidates are drawn one after the other; candidate j is kept when its structure (the five kinds) repeats no
+    kept class's and its symmetry score (the minimum over SYMMETRY_ROTATIONS) is at least MIN_SYMMETRY_SCORE, until
+    `classes` are kept. Candidates are scored `workers` at a time in worker processes: the result does not depend on
+    `workers`."""
     if classes < 1:
         raise ValueError(f"classes must be >= 1, got {classes}")
     combos = len(SECTIONS) * len(BASES) * len(TOPS) * len(SIDES) * len(REARS)
@@ -361,41 +384,50 @@ def generate(seed: int = DEFAULT_SEED, classes: int = DEFAULT_CLASSES):
         raise ValueError(f"classes must be <= {combos} (distinct part structures), got {classes}")
     names = class_names(classes)
     rng = np.random.default_rng([seed, 5])
-    kept, seen, rejected = [], set(), 0
+    kept, seen, drawn = [], set(), 0
+    batch = max(1, 4 * workers)
     while len(kept) < classes:
-        for _ in range(_MAX_TRIES):
-            template = _random_template(rng, names[len(kept)], (seed, len(kept)))
-            structure = (template.section, template.base, template.top, template.sides, template.rear)
-            if structure in seen:
-                rejected += 1
+        if drawn > _MAX_TRIES * classes:
+            raise RuntimeError(f"only {len(kept)} acceptable templates in {drawn} candidates (seed {seed})")
+        candidates = []
+        for _ in range(batch):
+            candidates.append(_random_template(rng, f"candidate{drawn}", (seed, drawn)))
+            drawn += 1
+        fresh = [t for t in candidates if _structure(t) not in seen]
+        scores = dict(zip(fresh, _map(_score, [(t, t.key[1]) for t in fresh], workers), strict=True))
+        for template in candidates:
+            if len(kept) == classes or _structure(template) in seen or template not in scores:
                 continue
-            scores = symmetry_score(instance_mesh(template, 0), seed=len(kept))
-            if min(scores.values()) < MIN_SYMMETRY_SCORE:
-                rejected += 1
+            if min(scores[template].values()) < MIN_SYMMETRY_SCORE:
                 continue
-            seen.add(structure)
-            kept.append(ProceduralClass(template, tuple(scores.items())))
-            break
-        else:
-            raise RuntimeError(f"no acceptable template for class {len(kept)} in {_MAX_TRIES} tries (seed {seed})")
-    return tuple(kept), rejected
+            seen.add(_structure(template))
+            named = dataclasses.replace(template, name=names[len(kept)])
+            kept.append(ProceduralClass(named, tuple(scores[template].items())))
+    used = max(k.template.key[1] for k in kept) + 1  # candidates drawn up to the last kept one
+    return tuple(kept), used - classes
 
 
-def scene_sampler(kept):
-    """callable(rng, size) -> scene of a uniformly drawn class of `kept` (ProceduralClass tuple), a uniformly drawn
-    instance, and a pose (pcjax.data.synthetic.sample_pose)."""
+def _structure(template: Template) -> tuple:
+    return template.section, template.base, template.top, template.sides, template.rear
 
-    def sample(rng, size):
-        template = kept[int(rng.integers(len(kept)))].template
-        instance = int(rng.integers(INSTANCES))
-        return {
-            "shape": template.name,
-            "variant": instance,
-            "mesh": instance_mesh(template, instance),
-            **synthetic.sample_pose(rng, size),
-        }
 
-    return sample
+def draw_scene_class(names: tuple, rng):
+    """(class name, instance) uniformly over `names` and INSTANCES."""
+    return names[int(rng.integers(len(names)))], int(rng.integers(INSTANCES))
+
+
+def mesh_of(kept: tuple, name: str, instance: int) -> Mesh:
+    """The mesh of instance `instance` of the class named `name` in `kept`."""
+    for cls in kept:
+        if cls.name == name:
+            return instance_mesh(cls.template, instance)
+    raise ValueError(f"no procedural class named {name!r}")
+
+
+def scene_source(kept) -> synthetic.SceneSource:
+    """The scenes of a procedural dataset of the classes `kept`: a class uniformly, an instance uniformly."""
+    names = tuple(cls.name for cls in kept)
+    return synthetic.SceneSource(SOURCE, functools.partial(draw_scene_class, names), functools.partial(mesh_of, kept))
 
 
 def split_of(class_name: str, instance: int) -> str:
@@ -413,26 +445,28 @@ def build_dataset(
     size: int = 128,
     overwrite=False,
     progress=None,
+    workers: int = 1,
 ):
     """Render `images` images of `classes` procedural classes of seed `seed` into out_dir (annotations.csv in the
     table format, source 'procedural', cad_index = instance + 1; split by `split_of`) -> the table's path.
-    Image k depends only on (seed, classes, k). See pcjax.data.synthetic.write_dataset."""
+    Image k depends only on (seed, classes, k), whatever `workers` generate and render. See
+    pcjax.data.synthetic.write_dataset."""
     synthetic.check_build_arguments(images, size)
-    kept, _ = generate(seed, classes)
+    kept, _ = generate(seed, classes, workers)
     return synthetic.write_dataset(
         out_dir,
         images=images,
         seed=seed,
         size=size,
-        source=SOURCE,
-        sample=scene_sampler(kept),
+        source=scene_source(kept),
         split=lambda index, scene: split_of(scene["shape"], scene["variant"]),
         overwrite=overwrite,
         progress=progress,
+        workers=workers,
     )
 
 
 def build_default(out_dir, *, images: int = DEFAULT_IMAGES, progress=None):
     """The built-in procedural benchmark as train.py renders it (DEFAULT_SEED, DEFAULT_CLASSES classes, DEFAULT_SIZE
-    px) -> table path."""
-    return build_dataset(out_dir, images=images, size=DEFAULT_SIZE, progress=progress)
+    px, in default_workers() processes) -> table path."""
+    return build_dataset(out_dir, images=images, size=DEFAULT_SIZE, progress=progress, workers=default_workers())

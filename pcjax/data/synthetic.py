@@ -12,6 +12,8 @@ on (seed, k), so a dataset is reproducible byte for byte from its seed.
 import math
 import os
 import sys
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -97,26 +99,43 @@ def sample_pose(rng, size: int = 128) -> dict:
     return {"angles": angles, "distance": distance, "scale": scale, "center": center}
 
 
-def sample_scene(rng, size: int = 128):
-    """Random scene of a hand-made shape -> dict shape, variant, mesh and `sample_pose`'s keys."""
-    shape = SHAPES[int(rng.integers(len(SHAPES)))]
-    variant = int(rng.integers(NUM_VARIANTS))
-    return {"shape": shape, "variant": variant, "mesh": mesh(shape, variant), **sample_pose(rng, size)}
+def draw_handmade(rng):
+    """(shape, CAD variant) of a hand-made scene, uniformly."""
+    return SHAPES[int(rng.integers(len(SHAPES)))], int(rng.integers(NUM_VARIANTS))
 
 
-def render_sample(seed: int, index: int, size: int = 128, sample=sample_scene):
-    """Image `index` of the dataset of `seed` -> (image uint8 RGB (size, size, 3), box (4,) ints, scene dict).
-    sample: callable(rng, size) -> scene (`sample_scene`, or pcjax.data.procedural's)."""
+@dataclass(frozen=True)
+class SceneSource:
+    """What a rendered dataset shows. draw: callable(rng) -> (class name, instance); mesh: callable(class name,
+    instance) -> pcjax.data.render.Mesh. Both picklable (module-level functions, or functools.partial of them), so
+    that worker processes can render with them."""
+
+    name: str
+    draw: Callable
+    mesh: Callable
+
+
+HANDMADE = SceneSource(SOURCE, draw_handmade, mesh)
+
+
+def sample_scene(rng, size: int = 128, source: SceneSource = HANDMADE):
+    """Random scene -> dict shape (class name), variant (instance) and `sample_pose`'s keys."""
+    shape, variant = source.draw(rng)
+    return {"shape": shape, "variant": variant, **sample_pose(rng, size)}
+
+
+def render_sample(seed: int, index: int, size: int = 128, source: SceneSource = HANDMADE):
+    """Image `index` of the dataset of `seed` -> (image uint8 RGB (size, size, 3), box (4,) ints, scene dict)."""
     rng = np.random.default_rng([seed, index])
-    scene = sample(rng, size)
-    image, mask = render_scene(scene, random_background(rng, size))
+    scene = sample_scene(rng, size, source)
+    image, mask = render_scene(scene, random_background(rng, size), source)
     return image, mask_box(mask), scene
 
 
-def render_scene(scene: dict, background):
+def render_scene(scene: dict, background, source: SceneSource = HANDMADE):
     """A scene of `sample_scene` on a (S, S, 3) uint8 background -> (image uint8 RGB, mask bool)."""
     return render_mesh(
-        scene["mesh"],
+        source.mesh(scene["shape"], scene["variant"]),
         scene["angles"],
         size=background.shape[0],
         scale=scene["scale"],
@@ -162,30 +181,108 @@ def check_build_arguments(images: int, size: int, val_fraction: float = 0.0) -> 
         raise ValueError(f"val_fraction must be in [0, 1], got {val_fraction}")
 
 
-def write_dataset(out_dir, *, images: int, seed: int, size: int, source: str, sample, split, overwrite, progress):
+def _render_into(folder: str, seed: int, indices, size: int, source: SceneSource, report=None):
+    """Render images `indices` as JPEGs into folder/images -> [(index, box, scene)]. report: callable(count) after
+    every image, or None."""
+    done = []
+    for index in indices:
+        image, box, scene = render_sample(seed, index, size, source)
+        with open(os.path.join(folder, _image_path(index)), "wb") as handle:
+            handle.write(_encode_jpeg(image))
+        done.append((index, box, scene))
+        if report is not None:
+            report(1)
+    return done
+
+
+def _image_path(index: int) -> str:
+    return f"images/{index:06d}.jpg"
+
+
+def _worker(queue, folder, seed, indices, size, source):
+    """Worker process: render `indices`, putting ("done", n) after each image, then ("rows", rows) or ("error",
+    message)."""
+    try:
+        rows = _render_into(folder, seed, indices, size, source, report=lambda n: queue.put(("done", n)))
+        queue.put(("rows", rows))
+    except BaseException as error:  # noqa: BLE001 - reported to the parent, which raises it
+        queue.put(("error", f"{type(error).__name__}: {error}"))
+
+
+def _by_class(seed: int, images: int, source: SceneSource, workers: int):
+    """Image indices split into `workers` lists, each holding whole classes (so that each process builds the
+    meshes of its own classes only), balanced by image count."""
+    classes = [source.draw(np.random.default_rng([seed, index]))[0] for index in range(images)]
+    counts = {}
+    for name in classes:
+        counts[name] = counts.get(name, 0) + 1
+    loads, owner = [0] * workers, {}
+    for name in sorted(counts, key=lambda n: (-counts[n], n)):
+        w = loads.index(min(loads))
+        owner[name], loads[w] = w, loads[w] + counts[name]
+    return [[k for k, name in enumerate(classes) if owner[name] == w] for w in range(workers)]
+
+
+def _render_parallel(folder, seed, images, size, source, workers, progress):
+    """Render all images with `workers` spawned processes -> [(index, box, scene)] in index order."""
+    import multiprocessing
+
+    context = multiprocessing.get_context("spawn")
+    queue = context.Queue()
+    processes = [
+        context.Process(target=_worker, args=(queue, folder, seed, part, size, source), daemon=True)
+        for part in _by_class(seed, images, source, workers)
+    ]
+    for process in processes:
+        process.start()
+    rows, finished, done = [], 0, 0
+    try:
+        while finished < len(processes):
+            kind, value = queue.get()
+            if kind == "done":
+                done += value
+                if progress is not None:
+                    progress(done, images)
+            elif kind == "rows":
+                rows += value
+                finished += 1
+            else:
+                raise RuntimeError(f"rendering worker failed: {value}")
+    finally:
+        for process in processes:
+            if process.is_alive():
+                process.terminate()
+            process.join()
+    return sorted(rows, key=lambda row: row[0])
+
+
+def write_dataset(
+    out_dir, *, images: int, seed: int, size: int, source: SceneSource, split, overwrite, progress, workers: int = 1
+):
     """Render `images` images into out_dir -> path of out_dir/annotations.csv.
 
-    sample: callable(rng, size) -> scene (shape = class name, variant = instance, mesh and `sample_pose`'s keys);
-    split: callable(index, scene) -> "train" | "val". Written into a temp folder beside out_dir (images first, the
-    CSV last) and renamed into place, so out_dir is either absent/unchanged or complete. An existing non-empty
+    source: the classes and how a scene picks one; split: callable(index, scene) -> "train" | "val". workers > 1
+    renders in that many processes (the same bytes as one). Written into a temp folder beside out_dir (images first,
+    the CSV last) and renamed into place, so out_dir is either absent/unchanged or complete. An existing non-empty
     out_dir raises FileExistsError unless `overwrite`. progress: optional callable(done, total) after every image.
     """
     out_dir = os.path.abspath(os.fspath(out_dir))
     _prepare_target(out_dir, overwrite)
     with atomic_folder(out_dir) as temp_dir:
         os.mkdir(os.path.join(temp_dir, "images"))
+        if workers > 1 and images > 1:
+            rendered = _render_parallel(temp_dir, seed, images, size, source, min(workers, images), progress)
+        else:
+            count = iter(range(1, images + 1))
+            report = None if progress is None else (lambda n: progress(next(count), images))
+            rendered = _render_into(temp_dir, seed, range(images), size, source, report)
         columns = {column: [] for column in tables.COLUMNS}
-        for index in range(images):
-            image, box, scene = render_sample(seed, index, size, sample)
-            im_name = f"{index:06d}"
-            im_path = f"images/{im_name}.jpg"
-            with open(os.path.join(temp_dir, im_path), "wb") as handle:
-                handle.write(_encode_jpeg(image))
+        for index, box, scene in rendered:
             row = tables.table_row(
-                source=source,
+                source=source.name,
                 set=split(index, scene),
                 cls_name=scene["shape"],
-                im_name=im_name,
+                im_name=f"{index:06d}",
                 object=1,
                 cad_index=str(scene["variant"] + 1),
                 azimuth=scene["angles"][0],
@@ -196,12 +293,10 @@ def write_dataset(out_dir, *, images: int, seed: int, size: int, source: str, sa
                 right=box[2],
                 lower=box[3],
                 distance=scene["distance"],
-                im_path=im_path,
+                im_path=_image_path(index),
             )
             for column, value in row.items():
                 columns[column].append(value)
-            if progress is not None:
-                progress(index + 1, images)
         tables.write_table(os.path.join(temp_dir, "annotations.csv"), tables.from_columns(columns))
     return os.path.join(out_dir, "annotations.csv")
 
@@ -223,8 +318,7 @@ def build_dataset(
         images=images,
         seed=seed,
         size=size,
-        source=SOURCE,
-        sample=sample_scene,
+        source=HANDMADE,
         split=split,
         overwrite=overwrite,
         progress=progress,
