@@ -151,18 +151,19 @@ def flag_of(f: dataclasses.Field) -> str:
 
 PAPER = TrainConfig()
 RECIPES = {
-    # ResNet-18 from scratch on the built-in synthetic set at 32 px, a higher learning rate for random weights,
-    # lr / 10 for the last 5 of 18 epochs; about 9 minutes on 2 CPU cores (docs/demo.md has the trials behind it).
+    # ResNet-18 from scratch on the built-in procedural benchmark (80 base classes train, 20 novel ones never seen)
+    # at 32 px, a higher learning rate for random weights, lr / 10 for the last 3 of 13 epochs; about 10 minutes on
+    # 2 CPU cores with the rendering of the set (docs/demo.md has the runs behind it).
     "demo": dataclasses.replace(
         PAPER,
         dataset="procedural",
         data_root=os.path.join("data", "procedural"),
         synthetic_images=6000,
         arch="resnet18",
-        epochs=18,
+        epochs=13,
         lr=1e-3,
         lr_feat=1e-3,
-        lr_step=14,
+        lr_step=11,
         image_size=32,
         out=os.path.join("runs", "demo"),
         workers=2,
