@@ -10,12 +10,13 @@ Defaults are the paper's recipe (ResNet-50, batch 32, 15 epochs, Adam lr 1e-4 wi
 12, PoseNCE κ = 1, τ = 0.5, linear weighting, flip and ±15° rotation). --recipe starts from a named preset
 (pcjax.config.RECIPES); options given on the command line override it. Writes under --out: train.log,
 metrics.jsonl, checkpoints/step-…/ (every epoch and every --save-every steps; the newest two are kept),
-weights.safetensors, curves.png and the final evaluation.
+weights.safetensors, curves.png and the final evaluation. A run locks its --out (--out/.lock) while it runs; a
+--resume whose table rows, labels or images differ from the run's is refused (--resume-anyway goes on).
 
-Exit status: 0 done; 1 bad input (options, tables, images, weights, a non-empty --out, a full disk: one line
-says what and where); 2 bad command line; 3 the loss, a gradient or the parameters became NaN or infinite (the last
-good checkpoint is kept); 130 SIGINT (Ctrl-C), 143 SIGTERM: the current step is finished and checkpointed, continue
-with --resume. More in docs/failures.md.
+Exit status: 0 done; 1 bad input (options, tables, images, weights, a non-empty --out or one in use, an output
+that is an input, different data on --resume, a full disk: one line says what and where); 2 bad command line; 3 the
+loss, a gradient or the parameters became NaN or infinite (the last good checkpoint is kept); 130 SIGINT (Ctrl-C),
+143 SIGTERM: the current step is finished and checkpointed, continue with --resume. More in docs/failures.md.
 
 Several machines: run the same command on each, with --coordinator HOST:PORT --num-processes N --process-id I
 (or JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID, or --distributed to let JAX detect a
@@ -58,6 +59,11 @@ def build_parser() -> argparse.ArgumentParser:
             options["type"] = _value_type(f)
         add(configs.flag_of(f), **options)
     add("--resume", action="store_true", help="continue from the newest checkpoint under --out")
+    add(
+        "--resume-anyway",
+        action="store_true",
+        help="--resume although the table's rows, labels or images differ from the run's (the difference is logged)",
+    )
     add("--overwrite", action="store_true", help="start afresh in a non-empty --out, deleting the run there")
     add("--coordinator", default=os.environ.get("JAX_COORDINATOR_ADDRESS"), help="multi-host: HOST:PORT")
     add("--num-processes", type=int, default=_env_int("JAX_NUM_PROCESSES"), help="multi-host: process count")
@@ -78,6 +84,7 @@ def parse_args(argv):
     args = parser.parse_args(argv)
     if args.demo and args.recipe not in (None, "demo"):
         parser.error("--demo and --recipe are exclusive")
+    args.resume = args.resume or args.resume_anyway
     if args.resume and args.overwrite:
         parser.error("--resume and --overwrite are exclusive")
     recipe = "demo" if args.demo or not argv else args.recipe
@@ -112,17 +119,36 @@ def init_distributed(args) -> None:
 
 def main(argv=None) -> int:
     config, args = parse_args(sys.argv[1:] if argv is None else argv)
-    from pcjax import training
+    from pcjax import files, training
 
+    lock = None
     try:  # every process, before any of them can write (process 0 waits for the others in initialize)
+        if not args.distributed and not args.process_id:  # the writing process (0) locks the run folder
+            lock = files.lock_folder(config.run_folder, "--out")
+        training.check_outputs_apart(config, overwrite=args.overwrite)
         training.prepare_run_folder(config.run_folder, resume=args.resume, overwrite=args.overwrite)
+        init_distributed(args)
+        import jax
+
+        if args.distributed and jax.process_index() == 0:  # its index is known only now
+            lock = files.lock_folder(config.run_folder, "--out")
     except (ValueError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
+        if lock is not None:
+            lock.release()
         return 1
-    init_distributed(args)
+    try:
+        return run(config, args, lock)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def run(config, args, lock) -> int:
+    """Train with a RunLog: the errors and signals of docs/failures.md become one logged line and an exit status."""
     import jax
 
-    from pcjax import onednn
+    from pcjax import onednn, training
     from pcjax.runlog import RunLog, format_duration
 
     try:
@@ -130,6 +156,8 @@ def main(argv=None) -> int:
     except OSError as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
+    if lock is not None and lock.note:
+        log.info(f"note: {lock.note}")
     started = time.perf_counter()
     try:
         if args.recipe == "demo":
@@ -138,7 +166,7 @@ def main(argv=None) -> int:
                 f"demo: ResNet-18 from scratch on the {config.dataset} dataset"
                 f"{novel if config.dataset == 'procedural' else ''} (python train.py --help for the real thing)"
             )
-        code = training.train(config, log, resume=args.resume)
+        code = training.train(config, log, resume=args.resume, resume_anyway=args.resume_anyway)
         if args.recipe == "demo":
             log.info(f"demo finished in {format_duration(time.perf_counter() - started)}")
         return code

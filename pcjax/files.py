@@ -2,6 +2,7 @@
 
 Both go the same way: write into a temporary sibling (hidden, `.tmp-` prefix), fsync, then rename over the target.
 A write that fails for lack of space raises NoSpaceError naming the file, the bytes needed and the bytes free.
+Also here: advisory folder locks (`lock_folder`).
 """
 
 import contextlib
@@ -169,3 +170,77 @@ def atomic_write_json(path, obj) -> None:
     import json
 
     atomic_write_bytes(path, json.dumps(obj, indent=1).encode())
+
+
+# ----------------------------------------------------------------------------------------------- folder locks
+
+LOCK_FILE = ".lock"
+
+
+class FolderLock:
+    """An advisory lock of a folder held by this process: an flock on FOLDER/.lock, which holds the holder's pid,
+    host, command and start time (for the message of the process it refuses). `release()` deletes the file."""
+
+    def __init__(self, fd: int, path: str, note: str | None):
+        self.fd, self.path, self.note = fd, path, note
+
+    def release(self) -> None:
+        if self.fd is None:
+            return
+        with contextlib.suppress(OSError):
+            os.unlink(self.path)  # while still holding it: a process that opened this file retries on the new one
+        os.close(self.fd)
+        self.fd = None
+
+
+def _holder(text: str) -> str:
+    """The holder named in a lock file's text: "process 123 on host (command, since time)", or what it says."""
+    import json
+
+    try:
+        who = json.loads(text)
+        return f"process {who['pid']} on {who['host']} ({who['command']}, since {who['since']})"
+    except (ValueError, KeyError, TypeError):
+        return repr(text.strip()[:200]) if text.strip() else "another process"
+
+
+def lock_folder(folder, what: str = "folder") -> FolderLock:
+    """Lock `folder` (created when absent) for this process, or raise FileError (errno EBUSY) naming the process
+    that holds it: "WHAT FOLDER is in use by process PID on HOST (COMMAND, since TIME): …". The lock goes with the
+    process (flock): a holder killed by SIGKILL leaves the file but not the lock, and the next `lock_folder` takes
+    it over; FolderLock.note then says so. An unwritable folder is a FileError naming it."""
+    import fcntl
+    import json
+    import socket
+    import sys
+    import time
+
+    path = os.path.join(os.fspath(folder), LOCK_FILE)
+    while True:
+        try:
+            os.makedirs(folder, exist_ok=True)
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+        except OSError as error:
+            raise FileError(error.errno, f"{folder}: cannot write the run folder ({error.strerror})") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            with open(path, encoding="utf-8", errors="replace") as f:
+                holder = _holder(f.read())
+            os.close(fd)
+            message = f"{what} {folder} is in use by {holder}: wait for it to finish, or stop it (lock {path})"
+            raise FileError(errno.EBUSY, message) from None
+        try:
+            current = os.stat(path).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            current = False
+        if not current:  # its holder deleted it (released) between our open and our flock: lock the new one
+            os.close(fd)
+            continue
+        left = os.read(fd, 4096).decode("utf-8", errors="replace")
+        note = f"took over the lock of {_holder(left)}, which no longer holds it (killed?)" if left.strip() else None
+        since = time.strftime("%Y-%m-%d %H:%M:%S")
+        me = {"pid": os.getpid(), "host": socket.gethostname(), "command": " ".join(sys.argv)[:500], "since": since}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(me).encode(), 0)
+        return FolderLock(fd, path, note)

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field, fields
 
 from pcjax import datasets, evaluation, report
 from pcjax.config import TrainConfig
-from pcjax.files import atomic_write_json
+from pcjax.files import LOCK_FILE, atomic_write_json
 from pcjax.runlog import Progress, RunLog, format_duration, read_jsonl
 
 # What a run writes into its folder (and --overwrite deletes): files, the checkpoints folder, evaluate.py's reports
@@ -116,11 +116,29 @@ def prepare_run_folder(out: str, *, resume: bool, overwrite: bool) -> None:
             os.unlink(path)
 
 
+def check_outputs_apart(config: TrainConfig, *, overwrite: bool = False) -> None:
+    """ValueError before any work when something the run writes (or --overwrite deletes) under its folder is one
+    of its inputs, the table or the --init weights, symlinks resolved (pcjax.cli.check_outputs_apart)."""
+    from pcjax.cli import check_outputs_apart as apart
+
+    out = config.run_folder
+    try:
+        table = datasets.resolve(config.dataset, config.data_root)[1]
+    except ValueError:  # an unknown dataset: reported by setup, with the others
+        table = None
+    outputs = [os.path.join(out, name) for name in RUN_OUTPUTS]
+    outputs += [os.path.join(out, name) + os.sep for name in RUN_FOLDERS]
+    if overwrite and os.path.isdir(out):
+        outputs += [os.path.join(out, n) + os.sep for n in os.listdir(out) if n.startswith(EVAL_FOLDER_PREFIX)]
+    apart([("output", path) for path in outputs], [("--dataset", table), ("--init", config.init)])
+
+
 def _run_entries(out: str) -> list:
-    """What in `out` makes it a run folder not to write over: everything but the two log files, and the metrics
-    log too once it holds a step (so a run that failed before its first step can be fixed and started again)."""
+    """What in `out` makes it a run folder not to write over: everything but the two log files and the lock, and
+    the metrics log too once it holds a step (so a run that failed before its first step can be fixed and started
+    again)."""
     entries = sorted(os.listdir(out)) if os.path.isdir(out) else []
-    found = [name for name in entries if name not in LOG_FILES]
+    found = [name for name in entries if name not in (*LOG_FILES, LOCK_FILE)]
     if "metrics.jsonl" in entries:
         try:
             logged = read_jsonl(os.path.join(out, "metrics.jsonl"), warn=lambda message: None)  # --resume reports it
@@ -211,6 +229,7 @@ class Run:
     stop: StopSignals = field(default_factory=StopSignals)
     replaced: int = 0  # training samples whose image failed to decode, replaced (skip_bad)
     bad_paths: set = field(default_factory=set)  # those images
+    data: dict = field(default_factory=dict)  # data_fingerprint of the rows, recorded in every checkpoint
 
     @property
     def out(self) -> str:
@@ -286,9 +305,10 @@ def _usable(rows, what: str, config: TrainConfig, root: str, table_path: str, lo
     return tables.rows_take(rows, check.usable), check.counts
 
 
-def setup(config: TrainConfig, log: RunLog, resume: bool = False) -> Run:
+def setup(config: TrainConfig, log: RunLog, resume: bool = False, resume_anyway: bool = False) -> Run:
     """Read the data, build the model and the compiled step, or (resume) continue the newest checkpoint of the
-    run folder. Returns the Run at its starting step."""
+    run folder: its options (`check_resumable`) and data (`check_same_data`; resume_anyway: a difference is
+    logged, not refused) must be the run's. Returns the Run at its starting step."""
     import jax
 
     from pcjax import checkpoint
@@ -303,6 +323,7 @@ def setup(config: TrainConfig, log: RunLog, resume: bool = False) -> Run:
             f"--bs {config.bs} must split evenly over {process_count} processes x {len(devices)} local devices"
         )
     entry, table_path, root, train_rows, val_groups, val_rows, order, left_out = _read_rows(config, log)
+    data = data_fingerprint(train_rows, val_rows, root)
     paper = evaluation.read_paper_tables() if config.eval else {}
     per_epoch = loader.steps_per_epoch(tables.num_rows(train_rows), config.bs)
     if per_epoch == 0:
@@ -324,8 +345,11 @@ def setup(config: TrainConfig, log: RunLog, resume: bool = False) -> Run:
         log.info(f"--resume: no checkpoint under {checkpoint.checkpoint_dir(config.run_folder)} yet, starting afresh")
         log.truncate_after(0)
     elif resume:
-        params, state, opt_state, meta = checkpoint.load(last_saved, opt_state, like=(params, state))
+        meta = checkpoint.read_meta(last_saved)  # options first: a changed --arch is named, not a key mismatch
         check_resumable(meta, config, per_epoch, last_saved)
+        for note in check_same_data(meta, data, last_saved, anyway=resume_anyway):
+            log.info(f"note: {note}")
+        params, state, opt_state, meta = checkpoint.load(last_saved, opt_state, like=(params, state))
         step = int(meta["step"])
         log.truncate_after(step)
         log.info(f"resumed {last_saved}: step {step} (epoch {step // per_epoch + 1}, batch {step % per_epoch})")
@@ -365,6 +389,7 @@ def setup(config: TrainConfig, log: RunLog, resume: bool = False) -> Run:
         left_out=left_out,
         step=step,
         last_saved=last_saved,
+        data=data,
     )
 
 
@@ -383,6 +408,65 @@ def check_resumable(meta: dict, config: TrainConfig, per_epoch: int, path: str) 
         differ.append(f"steps per epoch: {meta.get('steps_per_epoch')} -> {per_epoch}")
     if differ:
         raise ValueError(f"cannot resume {path} with different settings: " + "; ".join(differ))
+
+
+def data_fingerprint(train_rows, val_rows, root: str) -> dict:
+    """What a run trains and validates on, JSON-ready, for `check_same_data`: the row counts, a digest of each table
+    column over the training then the validation rows (rows and labels), a digest of the images (path and size of
+    each image the rows use, in order) and the data root (shown, not compared: the same data may move)."""
+    import hashlib
+
+    import numpy as np
+
+    from pcjax.data import table as tables
+
+    rows = tables.concat([train_rows, val_rows])
+
+    def digest(values) -> str:
+        if values.dtype.kind in "US":
+            data = "\x1f".join(values.tolist()).encode("utf-8", errors="surrogatepass")
+        else:
+            data = np.ascontiguousarray(values, np.float64 if values.dtype.kind == "f" else np.int64).tobytes()
+        return hashlib.sha256(data).hexdigest()[:16]
+
+    images = hashlib.sha256()
+    for im_path in dict.fromkeys(rows["im_path"].tolist()):
+        full = os.path.join(root, im_path)
+        images.update(f"{im_path}\x1f{os.path.getsize(full) if os.path.isfile(full) else -1}\n".encode())
+    return {
+        "train_rows": tables.num_rows(train_rows),
+        "val_rows": tables.num_rows(val_rows),
+        "columns": {name: digest(rows[name]) for name in tables.COLUMNS},
+        "images": images.hexdigest()[:16],
+        "root": os.path.realpath(root),
+    }
+
+
+def check_same_data(meta: dict, data: dict, path: str, *, anyway: bool = False) -> list:
+    """Compare the data fingerprint a checkpoint recorded with this run's (`data_fingerprint`). A difference is a
+    ValueError naming it ("cannot resume … with different data: values of azimuth; …"), or with `anyway` a note.
+    Returns the notes to log (a checkpoint of an older pcjax records no fingerprint: nothing to compare)."""
+    saved = meta.get("data")
+    if not isinstance(saved, dict) or not isinstance(saved.get("columns"), dict):
+        return [f"{path} records no data fingerprint (an older checkpoint): the data is not compared"]
+    differ = []
+    for key, label in (("train_rows", "training rows"), ("val_rows", "validation rows")):
+        if saved.get(key) != data[key]:
+            differ.append(f"{label}: {saved.get(key)} -> {data[key]}")
+    columns = [name for name, value in data["columns"].items() if saved["columns"].get(name) != value]
+    if columns:
+        differ.append(f"values of {', '.join(columns)}")
+    if saved.get("images") != data["images"]:
+        differ.append("images (the paths or sizes of the files the rows use)")
+    if not differ:
+        return []
+    where = (
+        f" (the run's data root: {saved.get('root')}, now {data['root']})" if saved.get("root") != data["root"] else ""
+    )
+    message = f"{path} was trained on different data: {'; '.join(differ)}{where}"
+    if anyway:
+        return [f"--resume-anyway: {message}"]
+    raise ValueError(f"cannot resume: {message}; --resume-anyway continues all the same")
 
 
 def _comparable(name: str, value):
@@ -409,6 +493,7 @@ def _save(run: Run, current_step: int) -> None:
         "steps_per_epoch": run.per_epoch,
         "rng": run.rng_data,
         "config": run.config.as_dict(),
+        "data": run.data,
     }
     run.last_saved = checkpoint.save(run.out, params=host_params, state=host_state, opt_state=host_opt, meta=meta)
 
@@ -673,12 +758,13 @@ def final_report(run: Run, params, state) -> None:
     log.info(f"wrote {os.path.join(run.out, 'eval.json')} and eval.png")
 
 
-def train(config: TrainConfig, log: RunLog, resume: bool = False) -> int:
-    """Run training to config.epochs (or config.steps), from the newest checkpoint with `resume`; returns 0.
-    Raises NonFiniteLoss, Interrupted (SIGTERM / SIGINT), ValueError, OSError."""
+def train(config: TrainConfig, log: RunLog, resume: bool = False, resume_anyway: bool = False) -> int:
+    """Run training to config.epochs (or config.steps), from the newest checkpoint with `resume` (resume_anyway: even
+    on different data, see `setup`); returns 0. Raises NonFiniteLoss, Interrupted (SIGTERM / SIGINT), ValueError,
+    OSError."""
     stop = StopSignals()
     with stop.installed():
-        run = setup(config, log, resume)
+        run = setup(config, log, resume, resume_anyway)
         run.stop = stop
         total_images = run.total_steps * config.bs
         run.progress = Progress(

@@ -8,6 +8,7 @@ import errno
 import math
 import os
 import runpy
+import shutil
 import signal
 
 import jax
@@ -391,3 +392,120 @@ def test_a_refused_resume_names_the_option_and_paths_compare_resolved(tmp_path, 
     training.check_resumable(meta, same_table, 5, "ckpt")  # relative then absolute: the same table
     with pytest.raises(ValueError, match=r"^cannot resume ckpt with different settings: --lr-feat: 0.0001 -> 0.001$"):
         training.check_resumable(meta, dataclasses.replace(same_table, lr_feat=1e-3), 5, "ckpt")
+
+
+RESUMED = ["--dataset", "synthetic", "--arch", "resnet18", "--image-size", "32", "--bs", "4", "--steps", "3"]
+RESUMED += ["--no-eval", "--workers", "0"]
+
+
+@pytest.fixture(scope="module")
+def saved_run(dataset, tmp_path_factory):
+    """(data root, run folder): a run of RESUMED on a copy of the synthetic set, checkpointed at step 3 (no step
+    taken: setup's parameters), as train.py would have left it."""
+    base = tmp_path_factory.mktemp("saved")
+    root, out = base / "data", base / "run"
+    shutil.copytree(dataset, root)
+    config, _ = train["parse_args"]([*RESUMED, "--data-root", str(root), "--out", str(out)])
+    log = runlog.RunLog(str(out), enabled=False)
+    run = training.setup(config, log)
+    training._save(run, 3)
+    log.close()
+    return root, out
+
+
+def _resume(capsys, saved_run, tmp_path, *extra, change=None):
+    """train.py --resume on a copy of the saved run, the data copied elsewhere with change(table) applied."""
+    root, out = tmp_path / "data", tmp_path / "run"
+    shutil.copytree(saved_run[0], root)
+    shutil.copytree(saved_run[1], out)
+    if change is not None:
+        tables.write_table(root / "annotations.csv", change(tables.read_table(root / "annotations.csv")))
+    code = train["main"]([*RESUMED, "--data-root", str(root), "--out", str(out), "--resume", *extra])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def _turn_around(table):
+    table["azimuth"] = np.mod(table["azimuth"] + 180.0, 360.0)
+    return table
+
+
+def test_resume_refuses_different_labels_and_names_them(saved_run, tmp_path, capsys):
+    code, _, err = _resume(capsys, saved_run, tmp_path, change=_turn_around)  # was "resumed … step 3"
+    assert code == 1 and err.count("\n") == 1, err
+    assert err.startswith("error: cannot resume: ") and "was trained on different data: values of azimuth (" in err
+    assert err.strip().endswith("--resume-anyway continues all the same")
+
+
+def test_resume_anyway_goes_on_with_the_difference_logged(saved_run, tmp_path, capsys):
+    code, out, err = _resume(capsys, saved_run, tmp_path, "--resume-anyway", change=_turn_around)
+    assert code == 0, err
+    assert "note: --resume-anyway: " in out and "values of azimuth" in out and "resumed " in out
+
+
+def test_resume_on_the_same_data_moved_elsewhere_is_accepted(saved_run, tmp_path, capsys):
+    code, out, err = _resume(capsys, saved_run, tmp_path)
+    assert code == 0 and "resumed " in out and "different data" not in out + err, out + err
+
+
+def test_resume_with_another_arch_names_the_option(saved_run, tmp_path, capsys):
+    code, _, err = _resume(capsys, saved_run, tmp_path, "--arch", "resnet34")  # was a list of mismatched keys
+    assert code == 1 and "with different settings: --arch: 'resnet18' -> 'resnet34'" in err, err
+
+
+# --------------------------------------------------------------------------------------- the run folder's lock
+
+
+def test_a_run_folder_in_use_is_refused_naming_the_holder(tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "run"
+    lock = files.lock_folder(out, "--out")  # as a running train.py holds it
+    try:
+        command = [sys.executable, str(REPO / "train.py"), "--dataset", "synthetic", "--out", str(out)]
+        done = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    finally:
+        lock.release()
+    assert done.returncode == 1, done.stderr  # both runs ran, into the same folder
+    assert done.stderr.startswith(f"error: --out {out} is in use by process {os.getpid()} on ")
+    assert done.stderr.count("\n") == 1 and "wait for it to finish, or stop it" in done.stderr
+    assert not out.joinpath(".lock").exists() and not out.joinpath("train.log").exists()
+
+
+def test_a_stale_lock_of_a_dead_process_is_taken_over_with_a_note(tmp_path, capsys):
+    import json
+    import subprocess
+
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    out = tmp_path / "run"
+    out.mkdir()
+    stale = {"pid": dead.pid, "host": "here", "command": "python train.py", "since": "2026-01-01 00:00:00"}
+    (out / ".lock").write_text(json.dumps(stale))  # what a run killed with SIGKILL leaves
+    assert train["main"](["--dataset", "nowhere.csv", "--out", str(out)]) == 1  # the lock is not "a used --out"
+    captured = capsys.readouterr()
+    assert f"note: took over the lock of process {dead.pid} on here (python train.py" in captured.out
+    assert "neither a dataset name" in captured.err and not (out / ".lock").exists()
+
+
+@pytest.mark.parametrize("overwrite", [False, True])
+def test_an_output_that_is_an_input_is_refused_before_any_work(dataset, tmp_path, capsys, overwrite):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "weights.safetensors").write_bytes(b"the weights to start from")
+    table = tmp_path / "table.csv"
+    (out / "checkpoints").mkdir()
+    shutil.copy(dataset / "annotations.csv", out / "checkpoints" / "table.csv")
+    table.symlink_to(out / "checkpoints" / "table.csv")
+    init = ["--init", str(out / "weights.safetensors")]
+    flags = ["--overwrite"] if overwrite else []
+    assert train["main"](["--dataset", str(dataset / "annotations.csv"), *init, "--out", str(out), *flags]) == 1
+    err = capsys.readouterr().err
+    weights = out / "weights.safetensors"
+    assert err == f"error: output {weights} is the input --init {weights}: choose another output\n"
+    assert train["main"](["--dataset", str(table), "--data-root", str(dataset), "--out", str(out), *flags]) == 1
+    err = capsys.readouterr().err
+    assert f"error: output {out}/checkpoints/ holds the input --dataset {table}" in err and err.count("\n") == 1
+    assert (out / "weights.safetensors").read_bytes() == b"the weights to start from"  # --overwrite deleted it
+    assert (out / "checkpoints" / "table.csv").exists()
