@@ -164,6 +164,8 @@ def evaluate_dataset(args: EvaluateOptions, say=print) -> int:
     if args.tsne:
         check_tsne()
     table = tables.read_table(table_path, root=root)
+    if repeated := tables.duplicate_rows(table):
+        say(f"warning: {table_path}: {repeated} rows repeat an earlier row exactly (each is counted as often)")
     rows = select_rows(args, entry, table, table_path)
     params, state, info = evaluation.load_weights(args.weights)
     image_size = args.image_size or info.get("image_size") or 224

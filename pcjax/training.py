@@ -255,6 +255,8 @@ def _read_rows(config: TrainConfig, log: RunLog):
     if entry.render is not None:
         ensure_rendered(entry, table_path, root, config.synthetic_images, log)
     table = tables.read_table(table_path, root=root)
+    if repeated := tables.duplicate_rows(table):
+        log.info(f"warning: {table_path}: {repeated} rows repeat an earlier row exactly (each is trained on as often)")
     unusable = {reason: n for reason, n in tables.select_with_counts(table, split="all")[1].items() if n}
     if unusable:
         counts = ", ".join(f"{reason} {n}" for reason, n in unusable.items())

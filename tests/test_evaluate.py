@@ -510,3 +510,12 @@ def test_ctrl_c_during_evaluate_is_one_line_and_exit_130(capsys, weights, datase
     monkeypatch.setattr(protocols, "predict_images", interrupted)
     code, _, err = run(capsys, "--weights", weights, "--images", dataset / "images" / "000000.jpg")
     assert code == 130 and err == "error: SIGINT (Ctrl-C): stopped\n"  # was a 19-line traceback
+
+
+def test_duplicated_rows_are_warned_with_a_count(capsys, weights, dataset, tmp_path):
+    table = tables.read_table(dataset / "annotations.csv")
+    path = tmp_path / "twice.csv"
+    tables.write_table(path, tables.concat([table, table]))
+    code, printed, err = run_eval(capsys, weights, dataset, tmp_path / "out", "--classes", "nothing", dataset=path)
+    assert f"warning: {path}: {tables.num_rows(table)} rows repeat an earlier row exactly" in printed
+    one_line_error(code, err, "unknown class 'nothing'")

@@ -210,6 +210,13 @@ def test_a_label_finite_only_in_float64_is_a_bad_row_not_a_divergence(dataset, t
     assert f"error: {path}: row " in err and "column 'azimuth' is out of range" in err and err.count("\n") == 1, err
 
 
+def test_duplicated_rows_are_warned_with_a_count(dataset, tmp_path, capsys):
+    path = _table_with(dataset, tmp_path, lambda t: tables.concat([t, tables.rows_take(t, [0, 5, 5])]))
+    args = ["--dataset", path, "--data-root", str(dataset), "--bs", "1000", "--out", str(tmp_path / "run")]
+    assert train["main"](args) == 1  # fewer rows than a batch: stops after reading them
+    assert f"warning: {path}: 3 rows repeat an earlier row exactly" in capsys.readouterr().out
+
+
 def test_skip_bad_leaves_the_row_out_and_counts_it(dataset, tmp_path, capsys):
     path = _table_with(dataset, tmp_path, _widen_first_train_box)
     config = TrainConfig(dataset=path, data_root=str(dataset), skip_bad=True, out=str(tmp_path / "run"))

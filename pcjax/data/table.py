@@ -115,6 +115,16 @@ def concat(parts):
     return {name: np.concatenate([part[name] for part in parts]) for name in COLUMNS}
 
 
+def duplicate_rows(table) -> int:
+    """Rows identical in every column to an earlier row (NaN equal to NaN): each is trained on and counted in the
+    metrics as often as it appears, which is seldom meant."""
+    n = num_rows(table)
+    if n < 2:
+        return 0
+    codes = np.stack([np.unique(table[name], return_inverse=True)[1].reshape(n) for name in COLUMNS], axis=1)
+    return n - len(np.unique(codes, axis=0))
+
+
 def angles_of(table):
     """(N, 3) float64 degrees [azimuth, elevation, inplane_rotation]."""
     return np.stack([table[name].astype(np.float64) for name in ANGLE_COLUMNS], axis=1)
