@@ -2,7 +2,8 @@
 
 Both go the same way: write into a temporary sibling (hidden, `.tmp-` prefix), fsync, then rename over the target.
 A write that fails for lack of space raises NoSpaceError naming the file, the bytes needed and the bytes free.
-Also here: advisory folder locks (`lock_folder`).
+A temporary file names its writer's pid (`.tmp-PID-XXXXXXXX<name>`): one left by a writer killed with SIGKILL is
+deleted by the next write of the same target. Also here: advisory folder locks (`lock_folder`).
 """
 
 import contextlib
@@ -76,6 +77,44 @@ def default_file_mode() -> int:
     return 0o666 & ~_umask()
 
 
+STALE_AFTER_S = 60.0  # a temporary file untouched this long whose writer's pid is gone is a leftover
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def remove_stale_temporaries(path) -> list:
+    """Delete the temporary files of earlier writes of `path` whose writer is gone (its pid not running here, and
+    the file untouched for STALE_AFTER_S): what a SIGKILL during a write leaves. Returns the paths deleted."""
+    import time
+
+    folder, name = os.path.split(os.path.abspath(path))
+    removed = []
+    try:
+        entries = os.listdir(folder)
+    except OSError:
+        return removed
+    for entry in entries:
+        middle = entry[len(".tmp-") : len(entry) - len(name)]
+        if not (entry.startswith(".tmp-") and entry.endswith(name) and "-" in middle):
+            continue
+        pid = middle.split("-", 1)[0]
+        stale = os.path.join(folder, entry)
+        with contextlib.suppress(OSError):
+            old = time.time() - os.lstat(stale).st_mtime > STALE_AFTER_S
+            if pid.isdigit() and int(pid) != os.getpid() and not _pid_alive(int(pid)) and old:
+                os.unlink(stale)
+                removed.append(stale)
+    return removed
+
+
 @contextlib.contextmanager
 def atomic_stream(path, *, commit_on_error: bool = False):
     """Context manager yielding a binary file object on a temporary file beside `path`; on leaving, the file is
@@ -84,7 +123,8 @@ def atomic_stream(path, *, commit_on_error: bool = False):
     recording of the frames before a failure). The file gets the usual mode of a new file."""
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
+    remove_stale_temporaries(path)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".tmp-{os.getpid()}-", suffix=os.path.basename(path))
     stream = os.fdopen(fd, "wb")
     committed = False
 

@@ -8,6 +8,7 @@ import os
 import re
 import subprocess
 import sys
+import time
 
 import jax
 import numpy as np
@@ -544,3 +545,19 @@ def test_verify_where_onednn_is_required_but_cannot_be_built_is_one_line(files, 
     assert run.returncode == 2 and _one_line(run.stderr), run.stderr  # was a 70-line traceback
     assert "--verify: cannot run the compiler" in run.stderr and "PCJAX_ONEDNN=auto" in run.stderr
     assert out.exists()  # the conversion itself is done
+
+
+def test_a_temporary_file_left_by_a_killed_convert_is_removed_by_the_next(files, tmp_path, capsys):
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    out = tmp_path / "out.safetensors"
+    stale = tmp_path / f".tmp-{dead.pid}-k1ll3d00out.safetensors"  # kill -9 mid-write (19-38 MB each)
+    fresh = tmp_path / f".tmp-{dead.pid}-j4stn0w0out.safetensors"  # touched a moment ago: maybe another host's
+    alive = tmp_path / ".tmp-1-w0rk1ng0out.safetensors"  # its writer (pid 1) still runs
+    other = tmp_path / f".tmp-{dead.pid}-k1ll3d00other.safetensors"  # another target's
+    for path in (stale, fresh, alive, other):
+        path.write_bytes(b"half a file")
+    for path in (stale, alive, other):
+        os.utime(path, (time.time() - 3600, time.time() - 3600))
+    assert main([str(files["torchvision"]), str(out)]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([out.name, fresh.name, alive.name, other.name])
