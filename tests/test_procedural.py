@@ -196,3 +196,15 @@ def test_worker_processes_give_the_same_classes_and_bytes(dataset, tmp_path):
     for name in sorted(os.listdir(root / "images"))[::23]:
         assert (tmp_path / "parallel" / "images" / name).read_bytes() == (root / "images" / name).read_bytes()
     assert seen[-1] == 160 and path.endswith("annotations.csv")
+
+
+def test_command_line_builds_the_procedural_set(dataset, tmp_path, capsys):
+    root, table = dataset
+    out = tmp_path / "cli"
+    args = [str(out), "--images", "20", "--seed", "0", "--procedural", str(CLASSES), "--size", "48"]
+    assert synthetic.main(args) == 0
+    assert capsys.readouterr().out.strip() == os.path.join(out, "annotations.csv")
+    built = tables.read_table(out / "annotations.csv")
+    first = tables.rows_take(table, np.arange(20))  # image k depends only on (seed, classes, k)
+    for column in tables.COLUMNS:
+        assert np.array_equal(built[column], first[column]), column

@@ -1,6 +1,7 @@
 """Synthetic viewpoint dataset: rendered shapes on cluttered backgrounds, in the annotation-table format.
 
     python -m pcjax.data.synthetic OUT --images N --seed S [--size 128] [--val-fraction 0.2] [--overwrite]
+    python -m pcjax.data.synthetic OUT --images N --seed S --procedural CLASSES [--size 64]   # pcjax.data.procedural
 
 writes OUT/images/NNNNNN.jpg and OUT/annotations.csv (pcjax.data.table format, im_path relative to OUT).
 Every image shows one object of SHAPES (see pcjax.data.render for the shapes and the camera model) at a random
@@ -341,18 +342,40 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int_at_least(0), required=True, help="random seed (same seed, same bytes)")
     parser.add_argument("--size", type=int, default=128, help="image side in pixels (default 128)")
     parser.add_argument("--val-fraction", type=float, default=0.2, help="val share of the seen classes (default 0.2)")
+    parser.add_argument(
+        "--procedural",
+        type=int_at_least(2),
+        metavar="CLASSES",
+        help="the procedural benchmark of CLASSES generated classes (base and novel; docs/procedural.md) instead of "
+        "the hand-made shapes; --val-fraction does not apply",
+    )
     parser.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     args = parser.parse_args(argv)
+    progress = Progress(args.images, label="rendering", every_s=2.0)
     try:
-        path = build_dataset(
-            args.out,
-            images=args.images,
-            seed=args.seed,
-            size=args.size,
-            val_fraction=args.val_fraction,
-            overwrite=args.overwrite,
-            progress=Progress(args.images, label="rendering", every_s=2.0),
-        )
+        if args.procedural:
+            from pcjax.data import procedural
+
+            path = procedural.build_dataset(
+                args.out,
+                images=args.images,
+                seed=args.seed,
+                classes=args.procedural,
+                size=args.size,
+                overwrite=args.overwrite,
+                progress=progress,
+                workers=procedural.default_workers(),
+            )
+        else:
+            path = build_dataset(
+                args.out,
+                images=args.images,
+                seed=args.seed,
+                size=args.size,
+                val_fraction=args.val_fraction,
+                overwrite=args.overwrite,
+                progress=progress,
+            )
     except (ValueError, FileExistsError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
