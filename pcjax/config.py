@@ -6,17 +6,16 @@ generated from these fields, so adding an option touches this file only.
 """
 
 import dataclasses
-import math
 import os
 from dataclasses import dataclass, field
 
+from pcjax.limits import MIN_IMAGE_SIZE, finite_float32  # the range rules of every boundary (pcjax.limits)
 from pcjax.model import BACKBONES
 from pcjax.train_step import StepConfig
 
 ARCHS = tuple(BACKBONES)
 WEIGHTINGS = ("linear", "sqrt", "square", "sin", "sinsin")
 PRECISIONS = ("f32", "bf16")
-MIN_IMAGE_SIZE = 32  # ResNet's five stride-2 stages leave a 1x1 map here; smaller crops carry no more information
 
 
 def _at_least(low):
@@ -111,7 +110,7 @@ class TrainConfig:
             check, choices = f.metadata["check"], f.metadata["choices"]
             if value is None:
                 continue
-            if isinstance(value, float) and not math.isfinite(value):
+            if isinstance(value, float) and not finite_float32(value):  # 1e39 is infinite in float32
                 raise ValueError(f"{flag_of(f)} must be a finite number, got {value!r}")
             if choices is not None and value not in choices:
                 raise ValueError(f"{flag_of(f)} must be one of {', '.join(choices)}, got {value!r}")

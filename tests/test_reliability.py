@@ -101,7 +101,7 @@ BAD_OPTIONS = [
     ("--steps", "0"), ("--image-size", "16"), ("--lr", "nan"), ("--lr", "inf"), ("--lr-feat", "-1"),
     ("--pose-nce", "inf"), ("--rot", "nan"), ("--rot", "200"), ("--log-every", "0"), ("--seed", "-1"),
     ("--epochs", "0"), ("--workers", "-1"), ("--save-every", "-2"), ("--synthetic-images", "0"), ("--shot", "0"),
-    ("--lr-step", "-1"),
+    ("--lr-step", "-1"), ("--lr", "1e39"), ("--tau", "3.5e38"),  # finite as float64 only
 ]  # fmt: skip
 
 
