@@ -65,6 +65,9 @@ def plot_curves(metrics_path: str, png_path: str) -> None:
     if epochs:
         x = [r["step"] for r in epochs]
         axes[1].plot(x, [r.get("val_acc30", np.nan) for r in epochs], "o-", label="val acc30 (class mean)")
+        for key in sorted({k for r in epochs for k in r if k.startswith("val_acc30_") and k != "val_acc30_global"}):
+            group = key.removeprefix("val_acc30_")
+            axes[1].plot(x, [r.get(key, np.nan) for r in epochs], "s--", label=f"val acc30, {group} classes")
         axes[2].plot(
             x, [r.get("val_mederr", np.nan) for r in epochs], "o-", color="C3", label="val mederr (class mean)"
         )

@@ -664,12 +664,31 @@ def end_of_epoch(run: Run, sums: dict) -> None:
         )[0]
         entry.update({"val_acc30": summary["mean"]["acc30"], "val_mederr": summary["mean"]["mederr"]})
         entry.update({"val_acc30_global": summary["global"]["acc30"]})
+        entry.update(group_means(summary, run.val_groups))
         run.log.info(
             f"epoch {epoch}: train loss {entry['train_loss']:.3f} acc30 {entry['train_acc30']:.3f} | "
-            f"val acc30 {entry['val_acc30']:.3f} mederr {entry['val_mederr']:.1f}° (class means) | "
+            f"val acc30 {entry['val_acc30']:.3f} mederr {entry['val_mederr']:.1f}° (class means"
+            + "".join(
+                f", {k.removeprefix('val_acc30_')} {v:.3f}" for k, v in group_means(summary, run.val_groups).items()
+            )
+            + ") | "
             f"{format_duration(time.perf_counter() - run.start_time)} elapsed"
         )
     run.log.record(entry)
+
+
+def group_means(summary: dict, groups: dict) -> dict:
+    """{"val_acc30_<group>": class-mean Acc30 of the group's classes} from a summary over all validation rows, for
+    datasets with several groups (procedural: base, novel)."""
+    if len(groups) < 2:
+        return {}
+    means = {}
+    for name, rows in groups.items():
+        present = set(rows["cls_name"].tolist())
+        values = [row["acc30"] for cls, row in summary["classes"].items() if cls in present]
+        if values:
+            means[f"val_acc30_{name}"] = sum(values) / len(values)
+    return means
 
 
 # ------------------------------------------------------------------------------------------------- the end

@@ -298,6 +298,13 @@ def test_demo_on_the_procedural_benchmark_reports_base_and_novel_classes(env, tm
     assert all(name.startswith("b") for name in report["groups"]["base"]["summary"]["classes"])
 
 
+def test_group_means_average_each_groups_classes():
+    summary = {"classes": {"b000": {"acc30": 0.5}, "b001": {"acc30": 0.25}, "n000": {"acc30": 0.125}}}
+    groups = {"base": {"cls_name": np.array(["b000", "b001", "b000"])}, "novel": {"cls_name": np.array(["n000"])}}
+    assert training.group_means(summary, groups) == {"val_acc30_base": 0.375, "val_acc30_novel": 0.125}
+    assert training.group_means(summary, {"val": groups["base"]}) == {}  # one group: the overall mean says it
+
+
 def test_missing_synthetic_set_is_built(tmp_path):
     root = tmp_path / "built"
     log = RunLog(str(tmp_path / "run"), enabled=False)
