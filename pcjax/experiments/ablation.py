@@ -168,23 +168,34 @@ def bar_plot(path: str, table: dict) -> None:
 
 
 def curves_plot(path: str, plan: list) -> None:
-    """Validation Acc30 (class mean) per epoch of every finished run, one colour per variant -> PNG."""
+    """Validation Acc30 (class mean) per epoch of every finished run, one colour per variant, one panel per
+    evaluation group recorded every epoch (val_acc30_<group>; else all validation classes) -> PNG."""
     from pcjax.files import save_figure_png
     from pcjax.report import pyplot
     from pcjax.runlog import read_jsonl
 
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    colours = {variant: f"C{k}" for k, variant in enumerate(VARIANTS)}
+    runs = []
     for variant, seed, config in plan:
-        epochs = [r for r in read_jsonl(os.path.join(config.run_folder, "metrics.jsonl")) if r.get("kind") == "epoch"]
-        if epochs:
-            ax.plot([r["epoch"] for r in epochs], [r.get("val_acc30", np.nan) for r in epochs], "o-",
-                    color=colours[variant], alpha=0.7, label=variant if seed == 0 else None)  # fmt: skip
-    ax.set_xlabel("epoch")
-    ax.set_ylabel("val Acc30 (class mean over all validation classes)")
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend(fontsize=7)
+        metrics = os.path.join(config.run_folder, "metrics.jsonl")
+        epochs = [r for r in read_jsonl(metrics) if r.get("kind") == "epoch"] if os.path.isfile(metrics) else []
+        runs.append((variant, seed, epochs))
+    keys = sorted(
+        {k for _, _, e in runs for r in e for k in r if k.startswith("val_acc30_") and k != "val_acc30_global"}
+    )
+    keys = keys or ["val_acc30"]
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(keys), figsize=(7 * len(keys), 4.5), squeeze=False)
+    colours = {variant: f"C{k}" for k, variant in enumerate(VARIANTS)}
+    for ax, key in zip(axes[0], keys, strict=True):
+        for variant, seed, epochs in runs:
+            if epochs:
+                ax.plot([r["epoch"] for r in epochs], [r.get(key, np.nan) for r in epochs], "o-",
+                        color=colours[variant], alpha=0.6, label=variant if seed == 0 else None)  # fmt: skip
+        ax.set_xlabel("epoch")
+        group = key.removeprefix("val_acc30_") if key != "val_acc30" else "all validation"
+        ax.set_ylabel(f"val Acc30 (class mean, {group} classes)")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
     fig.tight_layout()
     save_figure_png(fig, path)
 
