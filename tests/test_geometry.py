@@ -52,7 +52,8 @@ def test_euler_to_matrix_broadcasts_leading_axes():
 
 
 def test_camera_looks_at_object_along_optical_axis():
-    """DESIGN's camera model: with i = 0, R maps the camera centre direction C/d onto the optical axis (0, 0, 1)."""
+    """The camera model (docs/conventions.md, section 3): with i = 0, R maps the camera centre direction C/d onto
+    the optical axis (0, 0, 1)."""
     rng = np.random.default_rng()
     angles = random_angles(rng, 64)
     angles[:, 2] = 0.0

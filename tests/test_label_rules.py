@@ -1,4 +1,4 @@
-"""The pose-variant augmentations' label rules (DESIGN.md), proven on rendered images.
+"""The pose-variant augmentations' label rules (docs/conventions.md, sections 3-4), proven on rendered images.
 
 An image rendered at pose p and transformed by pcjax.data.augment (rotate / hflip) must look like the rendering at
 the label the augmentation returns. Object centred at the principal point = image centre ((S − 1)/2, (S − 1)/2),

@@ -32,7 +32,8 @@ def random_angles(rng, n):
 
 
 def numpy_angle_loss(outputs, angles_deg):
-    """Float64 transcription of DESIGN.md: CE on the GT bin + SmoothL1(5·δ̂, 5·δ) averaged over N x 3."""
+    """Float64 transcription of the angle loss (docs/conventions.md, section 5, for the bins): CE on the GT bin +
+    SmoothL1(5·δ̂, 5·δ) averaged over N x 3."""
     a, e, i = np.asarray(angles_deg, np.float64).T
     coordinates = np.stack([np.mod(360.0 - a, 360.0), e + 90.0, np.mod(i + 180.0, 360.0)], -1)
     gt_bins = np.floor(coordinates / 15.0).astype(int)
@@ -96,7 +97,7 @@ def test_angle_loss_gradient_is_finite_and_matches_finite_differences():
 
 
 def numpy_weights(rotations, weighting):
-    """(N, 3, 3) float64 -> (N, N) negative weights of DESIGN.md, d = geodesic / π from scipy, self at 0."""
+    """(N, 3, 3) float64 -> (N, N) negative weights of PoseNCE, d = geodesic / π from scipy, self at 0."""
     r = Rotation.from_matrix(rotations)
     n = len(r)
     delta = np.array([[(r[i].inv() * r[k]).magnitude() for k in range(n)] for i in range(n)])

@@ -1,4 +1,4 @@
-"""The package surface: the public API of DESIGN.md exists, and pcjax imports and runs without torch."""
+"""The package surface: the public API of the README exists, and pcjax imports and runs without torch."""
 
 import subprocess
 import sys

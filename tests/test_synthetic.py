@@ -1,5 +1,6 @@
-"""Synthetic renderer and dataset: camera model vs an independent DESIGN.md implementation, visibility vs a ray
-caster, recoverable poses, dataset table / files / determinism / atomic writes, the command line."""
+"""Synthetic renderer and dataset: camera model vs an independent implementation of docs/conventions.md
+section 3, visibility vs a ray caster, recoverable poses, dataset table / files / determinism / atomic writes, the
+command line."""
 
 import math
 import os
@@ -23,7 +24,8 @@ angles_strategy = st.tuples(st.floats(0.0, 359.99), st.floats(-89.0, 89.0), st.f
 
 
 # ----------------------------------------------------------------------------------------------
-# Independent implementations of the DESIGN.md camera model (scipy rotations, homogeneous projection matrix)
+# Independent implementations of the camera model of docs/conventions.md section 3 (scipy rotations, homogeneous
+# projection matrix)
 
 
 def _design_camera(angles_deg, distance):

@@ -3,7 +3,7 @@
 Images are numpy arrays (H, W, 3) RGB uint8 unless stated; normalised images are float32.
 Every random augmentation is a pure function of (image, rng) with rng a ``np.random.Generator``.
 Boxes are (left, upper, right, lower) pixels, right/lower exclusive; angles are degrees
-[azimuth, elevation, inplane_rotation] in the dataset convention (see DESIGN.md).
+[azimuth, elevation, inplane_rotation] in the dataset convention (docs/conventions.md, section 1).
 
 Behaviour follows the reference (PIL + torchvision): PIL crop (outside = black, float boxes
 rounded), torchvision resize of the shorter side then centred black padding, PIL ImageEnhance

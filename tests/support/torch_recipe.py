@@ -1,5 +1,5 @@
 """PyTorch version of the PoseContrast training recipe (the reference train.py semantics), written from the paper
-and DESIGN.md independently of pcjax: the comparison side of tests/test_train_step.py and of
+and docs/conventions.md independently of pcjax: the comparison side of tests/test_train_step.py and of
 benchmarks/workloads.py.
 
 Bins and angle loss in the reference's bin coordinates, PoseNCE with float64 rotations (exact 0 distance on the
