@@ -14,7 +14,7 @@ from pcjax.data import procedural, synthetic
 from pcjax.data import render as rendering
 from pcjax.data import table as tables
 from tests.support.examples import examples
-from tests.test_synthetic import _mirror_invariant, _ray_cast_face_ids
+from tests.support.render_check import assert_renders_like_ray_casting, mirror_invariant
 
 CLASSES = 10  # generate(0, 10): 8 base, 2 novel; a few seconds
 KEPT, REJECTED = procedural.generate(0, CLASSES)
@@ -69,7 +69,7 @@ def test_meshes_are_normalised_and_mirror_symmetric(index):
     for instance in (0, 7):
         shape_mesh = procedural.instance_mesh(KEPT[index].template, instance)
         np.testing.assert_allclose(np.linalg.norm(shape_mesh.vertices, axis=1).max(), 1.0, rtol=1e-12)
-        assert _mirror_invariant(shape_mesh)
+        assert mirror_invariant(shape_mesh)
 
 
 @settings(max_examples=examples(40), deadline=None)
@@ -109,15 +109,7 @@ def test_painter_order_matches_ray_casting(index):
         angles = np.array([rng.uniform(0, 360), rng.uniform(-80, 85), rng.uniform(-180, 180)])
         distance = rng.uniform(1.6, 8.0)
         image, mask = rendering.render_mesh(shape_mesh, angles, size=size, scale=scale, distance=distance)
-        ids = _ray_cast_face_ids(shape_mesh, angles, size, scale, distance)
-        colours = rendering.shaded_colours(shape_mesh, angles[0], angles[1])
-        expected = np.where((ids >= 0)[..., None], colours[np.maximum(ids, 0)], 0)
-        padded = np.pad(ids, 1, mode="edge")
-        window = np.stack([padded[dy : dy + size, dx : dx + size] for dy in range(3) for dx in range(3)])
-        interior = (window == ids).all(axis=0) & (ids >= 0)
-        agree = (image[interior] == expected[interior]).all(axis=1).mean()
-        assert agree > 0.995, (index, angles, agree)
-        assert not ((ids >= 0) & ~mask).any()
+        assert_renders_like_ray_casting(shape_mesh, image, mask, angles, scale=scale, distance=distance)
 
 
 def test_euler_from_matrix_inverts_the_rotation():

@@ -10,13 +10,17 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.spatial.transform import Rotation
 
 import pcjax
 from pcjax.data import render as rendering
 from pcjax.data import synthetic
 from pcjax.data.table import read_table, validate_images
 from tests.support.examples import examples
+from tests.support.render_check import (
+    assert_renders_like_ray_casting,
+    design_projection,
+    mirror_invariant,
+)
 
 PSNR_JPEG_DB = 28.0  # stored JPEG (quality 90, 4:4:4) vs the rendered image; measured ≥ 31 dB
 
@@ -28,25 +32,6 @@ angles_strategy = st.tuples(st.floats(0.0, 359.99), st.floats(-89.0, 89.0), st.f
 # projection matrix)
 
 
-def _design_camera(angles_deg, distance):
-    """(R_cam, C): R_cam = Rx(e − 90°)·Rz(−a) as scipy's extrinsic z-then-x rotation; C on the viewing sphere."""
-    a, e = np.radians(angles_deg[0]), np.radians(angles_deg[1])
-    rotation = Rotation.from_euler("zx", [-angles_deg[0], angles_deg[1] - 90.0], degrees=True).as_matrix()
-    centre = distance * np.array([np.cos(e) * np.sin(a), -np.cos(e) * np.cos(a), np.sin(e)])
-    return rotation, centre
-
-
-def _design_projection(points, angles_deg, focal, distance, principal_point):
-    """Pixels of (N, 3) points: P = diag(f, f, −1)·[R | −R·C], divide, rotate by i CCW (y up), flip y, shift."""
-    rotation, centre = _design_camera(angles_deg, distance)
-    matrix = np.diag([focal, focal, -1.0]) @ np.hstack([rotation, -rotation @ centre[:, None]])
-    homogeneous = matrix @ np.vstack([points.T, np.ones(len(points))])
-    xy = homogeneous[:2] / homogeneous[2]
-    i = np.radians(angles_deg[2])
-    xy = np.array([[np.cos(i), -np.sin(i)], [np.sin(i), np.cos(i)]]) @ xy
-    return np.stack([xy[0] + principal_point[0], principal_point[1] - xy[1]], axis=1)
-
-
 @settings(max_examples=examples(50), deadline=None)
 @given(
     angles=angles_strategy,
@@ -55,10 +40,10 @@ def _design_projection(points, angles_deg, focal, distance, principal_point):
     principal=st.tuples(st.floats(0.0, 500.0), st.floats(0.0, 500.0)),
     seed=st.integers(0, 2**31),
 )
-def test_projection_matches_design_camera_model(angles, distance, focal, principal, seed):
+def test_projection_matches_the_camera_model(angles, distance, focal, principal, seed):
     points = np.random.default_rng(seed).uniform(-1.0, 1.0, size=(7, 3)) / math.sqrt(3.0)
     pixels, depth = rendering.project(points, angles, focal=focal, distance=distance, principal_point=principal)
-    expected = _design_projection(points, angles, focal, distance, principal)
+    expected = design_projection(points, angles, focal, distance, principal)
     np.testing.assert_allclose(pixels, expected, rtol=1e-9, atol=1e-7 * focal)
     assert np.all(depth > 0)
 
@@ -90,34 +75,6 @@ def test_object_origin_lands_on_the_principal_point(angles, center):
 # Visibility: painter's algorithm vs an independent ray caster
 
 
-def _ray_cast_face_ids(shape_mesh, angles_deg, size, scale, distance):
-    """(size, size) index of the nearest face hit by each pixel centre's ray (−1: background)."""
-    focal = scale * rendering.FILL_FRACTION * size * math.sqrt(distance**2 - 1.0)
-    rotation, centre = _design_camera(angles_deg, distance)
-    cy = cx = (size - 1) / 2.0
-    py, px = np.mgrid[0:size, 0:size].astype(np.float64)
-    x, y = px - cx, cy - py
-    i = np.radians(angles_deg[2])
-    u, v = np.cos(i) * x + np.sin(i) * y, -np.sin(i) * x + np.cos(i) * y  # undo the in-plane rotation
-    directions = np.stack([u / focal, v / focal, -np.ones_like(u)], axis=-1) @ rotation  # R_camᵀ·dir
-    best = np.full((size, size), np.inf)
-    ids = np.full((size, size), -1)
-    for index, face in enumerate(shape_mesh.faces):
-        corners = shape_mesh.vertices[face]
-        normal = np.cross(corners[1] - corners[0], corners[2] - corners[0])
-        denominator = directions @ normal
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = ((corners[0] - centre) @ normal) / denominator
-        hit = centre + t[..., None] * directions
-        inside = (t > 0) & (t < best)
-        for j in range(len(corners)):
-            edge = corners[(j + 1) % len(corners)] - corners[j]
-            inside &= (np.cross(edge, hit - corners[j]) @ normal) >= 0
-        best = np.where(inside, t, best)
-        ids = np.where(inside, index, ids)
-    return ids
-
-
 @pytest.mark.parametrize("shape", synthetic.SHAPES)
 def test_painter_order_matches_ray_casting(shape):
     rng = np.random.default_rng(sum(map(ord, shape)))
@@ -127,21 +84,7 @@ def test_painter_order_matches_ray_casting(shape):
         angles = np.array([rng.uniform(0, 360), rng.uniform(-80, 85), rng.uniform(-180, 180)])
         distance = rng.uniform(1.6, 8.0)
         image, mask = rendering.render(shape, angles, size=size, scale=scale, distance=distance, variant=variant)
-        ids = _ray_cast_face_ids(shape_mesh, angles, size, scale, distance)
-        colours = rendering.shaded_colours(shape_mesh, angles[0], angles[1])
-        expected = np.where((ids >= 0)[..., None], colours[np.maximum(ids, 0)], 0)
-        # Pixels whose 3x3 neighbourhood sees one face only (rasterisation may move face edges by a pixel).
-        padded = np.pad(ids, 1, mode="edge")
-        window = np.stack([padded[dy : dy + size, dx : dx + size] for dy in range(3) for dx in range(3)])
-        interior = (window == ids).all(axis=0) & (ids >= 0)
-        agree = (image[interior] == expected[interior]).all(axis=1).mean()
-        assert agree > 0.995, (shape, angles, agree)
-        # cv2.fillConvexPoly covers every pixel centre inside the silhouette plus edge pixels (≤ 1 pixel out),
-        # and draws sub-pixel slivers of thin parts seen edge-on as 1-pixel lines (a few pixels at most).
-        hit = ids >= 0
-        assert not (hit & ~mask).any()
-        near_hit = cv2.dilate(hit.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-        assert (mask & ~near_hit).sum() <= 3, (shape, angles)
+        assert_renders_like_ray_casting(shape_mesh, image, mask, angles, scale=scale, distance=distance)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -154,14 +97,6 @@ def test_shape_catalogue():
     assert set(synthetic.MIRROR_SYMMETRIC) < set(synthetic.SHAPES)
 
 
-def _mirror_invariant(shape_mesh):
-    """True when reflecting x -> −x maps every face (centroid, colour) onto a face of the mesh."""
-    key = lambda centre, colour: (*np.round(centre, 6), *np.round(colour, 3))
-    faces = list(zip(shape_mesh.centres, shape_mesh.colours, strict=True))
-    keys = {key(centre, colour) for centre, colour in faces}
-    return all(key(centre * [-1.0, 1.0, 1.0], colour) in keys for centre, colour in faces)
-
-
 @pytest.mark.parametrize("shape", synthetic.SHAPES)
 def test_meshes_are_normalised_and_symmetric_exactly_when_declared(shape):
     for variant in range(rendering.NUM_VARIANTS):
@@ -169,7 +104,7 @@ def test_meshes_are_normalised_and_symmetric_exactly_when_declared(shape):
         np.testing.assert_allclose(np.linalg.norm(shape_mesh.vertices, axis=1).max(), 1.0, rtol=1e-12)
         low, high = shape_mesh.vertices.min(axis=0), shape_mesh.vertices.max(axis=0)
         np.testing.assert_allclose(low + high, 0.0, atol=1e-12)
-        assert _mirror_invariant(shape_mesh) == (shape in synthetic.MIRROR_SYMMETRIC)
+        assert mirror_invariant(shape_mesh) == (shape in synthetic.MIRROR_SYMMETRIC)
     assert not np.allclose(rendering.mesh(shape, 1).vertices, rendering.mesh(shape, 2).vertices)
 
 
