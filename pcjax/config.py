@@ -105,18 +105,7 @@ class TrainConfig:
     log_every: float = _option(10.0, "seconds between progress lines when not on a terminal", check=_above(0))
 
     def __post_init__(self):
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            check, choices = f.metadata["check"], f.metadata["choices"]
-            if value is None:
-                continue
-            if isinstance(value, float) and not finite_float32(value):  # 1e39 is infinite in float32
-                raise ValueError(f"{flag_of(f)} must be a finite number, got {value!r}")
-            if choices is not None and value not in choices:
-                raise ValueError(f"{flag_of(f)} must be one of {', '.join(choices)}, got {value!r}")
-            verdict = check(value) if check is not None else True
-            if verdict is not True:
-                raise ValueError(f"{flag_of(f)} {verdict}, got {value!r}")
+        check_fields(self)
 
     @property
     def run_folder(self) -> str:
@@ -141,6 +130,23 @@ class TrainConfig:
             freeze_encoder=self.lr_feat == 0,
             precision=self.precision,
         )
+
+
+def check_fields(options) -> None:
+    """ValueError naming the flag of the first field of a dataclass of `_option` fields (TrainConfig, the
+    pretraining config) whose value fails its check or choices, or is a float that is not finite in float32."""
+    for f in dataclasses.fields(options):
+        value = getattr(options, f.name)
+        check, choices = f.metadata["check"], f.metadata["choices"]
+        if value is None:
+            continue
+        if isinstance(value, float) and not finite_float32(value):  # 1e39 is infinite in float32
+            raise ValueError(f"{flag_of(f)} must be a finite number, got {value!r}")
+        if choices is not None and value not in choices:
+            raise ValueError(f"{flag_of(f)} must be one of {', '.join(choices)}, got {value!r}")
+        verdict = check(value) if check is not None else True
+        if verdict is not True:
+            raise ValueError(f"{flag_of(f)} {verdict}, got {value!r}")
 
 
 def flag_of(f: dataclasses.Field) -> str:

@@ -3,12 +3,11 @@ main_moco.py with --mlp --aug-plus --cos --moco-t 0.2). The command line (`pytho
 from its fields, as train.py's is from pcjax.config.TrainConfig."""
 
 import dataclasses
-import math
 import os
 from dataclasses import dataclass
 
 from pcjax import moco
-from pcjax.config import ARCHS, MIN_IMAGE_SIZE, _above, _at_least, _option, flag_of
+from pcjax.config import ARCHS, MIN_IMAGE_SIZE, _above, _at_least, _option, check_fields
 from pcjax.datasets import DATASETS
 
 SPLITS = ("train", "all")
@@ -68,18 +67,7 @@ class PretrainConfig:
     log_every: float = _option(10.0, "seconds between progress lines when not on a terminal", check=_above(0))
 
     def __post_init__(self):
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            check, choices = f.metadata["check"], f.metadata["choices"]
-            if value is None:
-                continue
-            if isinstance(value, float) and not math.isfinite(value):
-                raise ValueError(f"{flag_of(f)} must be a finite number, got {value!r}")
-            if choices is not None and value not in choices:
-                raise ValueError(f"{flag_of(f)} must be one of {', '.join(choices)}, got {value!r}")
-            verdict = check(value) if check is not None else True
-            if verdict is not True:
-                raise ValueError(f"{flag_of(f)} {verdict}, got {value!r}")
+        check_fields(self)
         given = [
             flag
             for flag, value in (("--dataset", self.dataset), ("--images", self.images), ("--mcap", self.mcap))
