@@ -3,30 +3,54 @@
 import subprocess
 import sys
 
+import jax
+import numpy as np
+
 import pcjax
 
-PUBLIC = [
-    "euler_to_matrix",
-    "geodesic_distance",
-    "rotation_error_deg",
-    "pose_nce",
-    "angle_loss",
-    "encode_bins",
-    "decode_bins",
-]
 
+def test_public_api_runs_with_the_documented_shapes_and_units(tmp_path):
+    """Each README function on small random inputs: shapes, units (degrees, radians) and a value it must give."""
+    rng = np.random.default_rng(0)
+    angles = np.stack([rng.uniform(0, 360, 4), rng.uniform(-80, 80, 4), rng.uniform(-170, 170, 4)], 1)
+    rotations = np.asarray(pcjax.euler_to_matrix(angles))
+    assert rotations.shape == (4, 3, 3)
+    np.testing.assert_allclose(
+        rotations @ rotations.transpose(0, 2, 1), np.broadcast_to(np.eye(3), (4, 3, 3)), atol=1e-5
+    )
+    np.testing.assert_allclose(
+        np.asarray(pcjax.euler_to_matrix([0.0, 0.0, 0.0])), [[1, 0, 0], [0, 0, 1], [0, -1, 0]], atol=1e-7
+    )
+    assert np.all(np.asarray(pcjax.geodesic_distance(rotations, rotations)) == 0.0)  # radians, exact at 0
+    turned = angles + [0.0, 0.0, 20.0]
+    np.testing.assert_allclose(np.asarray(pcjax.rotation_error_deg(turned, angles)), 20.0, atol=1e-3)  # degrees
+    features = rng.normal(size=(4, 8)).astype(np.float32)
+    positives = features + 0.1 * rng.normal(size=(4, 8)).astype(np.float32)
+    loss = float(pcjax.pose_nce(features, positives, rotations))
+    assert np.isfinite(loss) and loss > 0
+    bins, offsets = pcjax.encode_bins(angles)
+    assert np.asarray(bins).shape == (4, 3) and np.all((np.asarray(offsets) >= 0) & (np.asarray(offsets) < 1))
 
-def test_public_functions_exist():
-    for name in PUBLIC:
-        assert callable(getattr(pcjax, name)), name
-    for module, names in {
-        "resnet": ["init", "apply"],
-        "head": ["init", "apply"],
-        "model": ["init", "apply", "predict", "save", "load"],
-        "data": ["preprocess_crop"],
-    }.items():
-        for name in names:
-            assert callable(getattr(getattr(pcjax, module), name)), f"pcjax.{module}.{name}"
+    key = jax.random.PRNGKey(0)
+    params, state = pcjax.model.init(key, arch="resnet18")
+    crops = np.stack(
+        [pcjax.data.preprocess_crop(rng.integers(0, 256, (40, 50, 3), dtype=np.uint8), (5, 4, 45, 36), size=32)] * 2
+    )
+    assert crops.shape == (2, 32, 32, 3) and crops.dtype == np.float32
+    outputs, _ = pcjax.model.apply(params, state, crops, train=False)
+    assert {k: v.shape for k, v in outputs.items()} == {
+        **{f"cls_{a}": (2, n) for a, n in (("azi", 24), ("ele", 12), ("inp", 24))},
+        **{f"reg_{a}": (2, n) for a, n in (("azi", 24), ("ele", 12), ("inp", 24))},
+    }
+    decoded = np.asarray(pcjax.decode_bins(outputs))
+    predicted = np.asarray(pcjax.model.predict(params, state, crops))
+    np.testing.assert_allclose(predicted, decoded, atol=1e-4)
+    assert predicted.shape == (2, 3) and np.all((predicted[:, 0] >= 0) & (predicted[:, 0] < 360))
+    assert np.isfinite(float(pcjax.angle_loss(outputs, angles[:2])))
+    pcjax.model.save(tmp_path / "w.safetensors", params, state)
+    loaded, _ = pcjax.model.load(tmp_path / "w.safetensors")
+    np.testing.assert_array_equal(np.asarray(pcjax.model.predict(loaded, state, crops)), predicted)
+    assert callable(pcjax.resnet.init) and callable(pcjax.head.apply)  # the pieces model composes
 
 
 def test_pcjax_works_without_torch():
