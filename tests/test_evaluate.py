@@ -508,7 +508,10 @@ def test_ctrl_c_during_evaluate_is_one_line_and_exit_130(capsys, weights, datase
         raise KeyboardInterrupt
 
     monkeypatch.setattr(protocols, "predict_images", interrupted)
-    code, _, err = run(capsys, "--weights", weights, "--images", dataset / "images" / "000000.jpg")
+    try:
+        code, _, err = run(capsys, "--weights", weights, "--images", dataset / "images" / "000000.jpg")
+    except KeyboardInterrupt:
+        pytest.fail("KeyboardInterrupt escaped evaluate.py's main (a traceback for the user)")
     assert code == 130 and err == "error: SIGINT (Ctrl-C): stopped\n"  # was a 19-line traceback
 
 
