@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pcjax import pose
+from pcjax import limits, pose
 from pcjax.data import augment, loader
 from pcjax.data import table as tables
 
@@ -273,10 +273,12 @@ def test_eval_batches_keep_order_and_match_preprocess_crop(dataset):
 
 def test_eval_batches_with_given_boxes(dataset):
     table, root = dataset
-    boxes = tables.boxes_of(table) + np.array([-5.0, -5.0, 5.0, 5.0])  # partly outside some images: black there
+    boxes = tables.boxes_of(table) + np.array([-5.0, -5.0, 5.0, 5.0])  # partly outside some images: clipped
     batch = next(iter(loader.eval_batches(table, root, batch_size=3, image_size=SIZE, boxes=boxes, workers=0)))
     assert set(batch) == {"images", "angles", "index"}
     image = cv2.cvtColor(cv2.imread(os.path.join(root, table["im_path"][1])), cv2.COLOR_BGR2RGB)
-    np.testing.assert_array_equal(batch["images"][1], augment.preprocess_crop(image, boxes[1], SIZE))
+    clipped = limits.clip_box(boxes[1], image.shape)
+    assert (clipped != boxes[1]).any()  # the case at hand: a box over the image's edge
+    np.testing.assert_array_equal(batch["images"][1], augment.preprocess_crop(image, clipped, SIZE))
     with pytest.raises(ValueError, match="boxes have shape"):
         loader.eval_batches(table, root, batch_size=3, boxes=boxes[:3])
