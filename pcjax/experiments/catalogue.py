@@ -6,7 +6,8 @@ instances at azimuth 0, and the generator's and renderer's speed.
 
 Writes OUT/catalogue.md (one row per class: group, structure, symmetry score per rotation and its minimum),
 OUT/azimuth0.png (a few instances of several classes at azimuth 0, elevation 15°, in-plane 0: every front plate
-faces the camera) and OUT/timing.json (seconds to generate the classes; images/s to render and write a dataset).
+faces the camera) and OUT/timing.json (seconds to generate the classes; images/s to build a set of --images
+images, meshes included, in --workers processes).
 """
 
 import os
@@ -64,16 +65,18 @@ def azimuth0_sheet(kept, size: int = 96):
     return np.concatenate(tiles, axis=1)
 
 
-def render_speed(seed: int, classes: int, images: int, size: int) -> float:
-    """Images/s of procedural.build_dataset (rendering, JPEG encoding and the table; the classes already
-    generated) into a temporary folder."""
+def render_speed(seed: int, classes: int, images: int, size: int, workers: int) -> float:
+    """Images/s of procedural.build_dataset in `workers` processes (building every instance's mesh, rendering, JPEG
+    encoding and the table; the classes already generated) into a temporary folder."""
     with tempfile.TemporaryDirectory() as folder:
         start = time.perf_counter()
-        procedural.build_dataset(os.path.join(folder, "set"), images=images, seed=seed, classes=classes, size=size)
+        procedural.build_dataset(
+            os.path.join(folder, "set"), images=images, seed=seed, classes=classes, size=size, workers=workers
+        )
         return images / (time.perf_counter() - start)
 
 
-def write_catalogue(out: str, *, seed: int, classes: int, images: int, size: int) -> dict:
+def write_catalogue(out: str, *, seed: int, classes: int, images: int, size: int, workers: int = 1) -> dict:
     """Write catalogue.md, azimuth0.png and timing.json into `out` -> the timing dict."""
     import cv2
 
@@ -81,7 +84,7 @@ def write_catalogue(out: str, *, seed: int, classes: int, images: int, size: int
 
     os.makedirs(out, exist_ok=True)
     start = time.perf_counter()
-    kept, rejected = procedural.generate(seed, classes)
+    kept, rejected = procedural.generate(seed, classes, workers)
     generate_s = time.perf_counter() - start
     atomic_write_bytes(os.path.join(out, "catalogue.md"), catalogue_markdown(kept, rejected).encode())
     ok, png = cv2.imencode(".png", cv2.cvtColor(azimuth0_sheet(kept), cv2.COLOR_RGB2BGR))
@@ -92,9 +95,10 @@ def write_catalogue(out: str, *, seed: int, classes: int, images: int, size: int
         "generate_s": generate_s,
         "classes": classes,
         "rejected": rejected,
-        "render_images_per_s": render_speed(seed, classes, images, size),
+        "render_images_per_s": render_speed(seed, classes, images, size, workers),
         "render_images": images,
         "render_size": size,
+        "workers": workers,
         "load_average": os.getloadavg(),
     }
     atomic_write_json(os.path.join(out, "timing.json"), timing)
@@ -106,17 +110,25 @@ def main(argv=None) -> int:
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--seed", type=int_at_least(0), default=procedural.DEFAULT_SEED, help="generator seed")
     parser.add_argument("--classes", type=int_at_least(1), default=procedural.DEFAULT_CLASSES, help="classes")
-    parser.add_argument("--images", type=int_at_least(1), default=1000, help="images rendered for the speed figure")
+    parser.add_argument(
+        "--images", type=int_at_least(1), default=procedural.DEFAULT_IMAGES, help="images rendered for the speed figure"
+    )
+    parser.add_argument(
+        "--workers", type=int_at_least(1), default=procedural.default_workers(), help="processes (default: the CPUs)"
+    )
     parser.add_argument("--size", type=int_at_least(32), default=procedural.DEFAULT_SIZE, help="image side, pixels")
     args = parser.parse_args(argv)
     try:
-        timing = write_catalogue(args.out, seed=args.seed, classes=args.classes, images=args.images, size=args.size)
+        timing = write_catalogue(
+            args.out, seed=args.seed, classes=args.classes, images=args.images, size=args.size, workers=args.workers
+        )
     except (ValueError, OSError, RuntimeError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
     print(
         f"{timing['classes']} classes in {timing['generate_s']:.1f} s ({timing['rejected']} rejected); "
-        f"rendering {timing['render_images_per_s']:.0f} images/s at {timing['render_size']} px; wrote {args.out}"
+        f"building a set of {timing['render_images']} images: {timing['render_images_per_s']:.0f} images/s at "
+        f"{timing['render_size']} px in {timing['workers']} process(es); wrote {args.out}"
     )
     return 0
 
