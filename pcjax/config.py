@@ -9,7 +9,11 @@ import dataclasses
 import os
 from dataclasses import dataclass, field
 
-from pcjax.limits import MIN_IMAGE_SIZE, finite_float32  # the range rules of every boundary (pcjax.limits)
+from pcjax.limits import (
+    DEFAULT_IMAGE_SIZE,
+    MIN_IMAGE_SIZE,
+    finite_float32,
+)  # the range rules of every boundary (pcjax.limits)
 from pcjax.model import BACKBONES
 from pcjax.train_step import StepConfig
 
@@ -93,7 +97,9 @@ class TrainConfig:
         "replace training samples whose image fails to decode, instead of stopping with an error",
         trajectory=True,
     )
-    image_size: int = _option(224, "crop side in pixels", check=_at_least(MIN_IMAGE_SIZE), trajectory=True)
+    image_size: int = _option(
+        DEFAULT_IMAGE_SIZE, "crop side in pixels", check=_at_least(MIN_IMAGE_SIZE), trajectory=True
+    )
     precision: str = _option("f32", "bf16: bf16 activations, f32 params/optimiser", choices=PRECISIONS, trajectory=True)
     seed: int = _option(0, "random seed of the model and the data order", check=_at_least(0), trajectory=True)
     out: str | None = _option(None, "run folder (default runs/<dataset>)")

@@ -20,10 +20,12 @@ PAPER_TABLES = "paper_tables.json"  # package data: the paper's reported figures
 # ------------------------------------------------------------------------------------------------- weights
 
 
-def load_weights(path: str):
+def load_weights(path: str, image_size: int | None = None):
     """Weights file, checkpoint folder or run folder -> (params, state, info dict with "source", "arch",
-    "image_size" (None when unknown)). Either container's parameters pass model.check_parameters (keys, shapes,
-    float or integer, finite) and its image_size limits.image_size, each error naming the file."""
+    "image_size" (the crop side to use: `image_size` when given, else the one the weights record, else
+    limits.DEFAULT_IMAGE_SIZE), "image_size_stored" (None when the weights record none)). Either container's
+    parameters pass model.check_parameters (keys, shapes, float or integer, finite) and its image_size
+    limits.image_size, each error naming the file."""
     from pcjax import checkpoint, limits, model, resnet
 
     if os.path.isdir(path):
@@ -49,6 +51,8 @@ def load_weights(path: str):
     if "encoder" not in params:
         raise ValueError(f"{info['source']}: holds no encoder (a viewpoint head only)")
     info["arch"] = resnet.arch_of(params["encoder"])
+    info["image_size_stored"] = info["image_size"]
+    info["image_size"] = image_size or info["image_size"] or limits.DEFAULT_IMAGE_SIZE
     return params, state, info
 
 

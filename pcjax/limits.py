@@ -9,6 +9,7 @@ the caller's WHAT names the option, file, row or key (docs/failures.md).
 import numpy as np
 
 FLOAT32_MAX = float(np.finfo(np.float32).max)
+DEFAULT_IMAGE_SIZE = 224  # the paper's crop side, for weights that do not record theirs
 MIN_IMAGE_SIZE = 32  # ResNet's five stride-2 stages leave a 1x1 map here; smaller crops carry no more information
 MAX_BOX_AREA_RATIO = 4.0  # a box more than this many times its image's area is refused (no detector means one)
 

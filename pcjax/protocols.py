@@ -167,8 +167,8 @@ def evaluate_dataset(args: EvaluateOptions, say=print) -> int:
     if repeated := tables.duplicate_rows(table):
         say(f"warning: {table_path}: {repeated} rows repeat an earlier row exactly (each is counted as often)")
     rows = select_rows(args, entry, table, table_path)
-    params, state, info = evaluation.load_weights(args.weights)
-    image_size = args.image_size or info.get("image_size") or 224
+    params, state, info = evaluation.load_weights(args.weights, args.image_size)
+    image_size = info["image_size"]
     prepare_out(out)
     rows, left_out = leave_out_bad_rows(args, rows, root, table_path)
     matches = match_detections(args, table, rows, root) if args.boxes else None
@@ -315,10 +315,10 @@ def predict_images(args: EvaluateOptions, say=print) -> int:
     ]
     inputs = [("--weights", args.weights), ("--boxes", args.boxes), *(("--images", path) for path in args.images)]
     check_outputs_apart(out, [*IMAGE_OUTPUTS, *pngs], inputs)
-    params, state, info = evaluation.load_weights(args.weights)
+    params, state, info = evaluation.load_weights(args.weights, args.image_size)
     if not args.no_fold:
         params, state = fold.fold_model(params, state)
-    image_size = args.image_size or info.get("image_size") or 224
+    image_size = info["image_size"]
     prepare_out(out)
     bad = [path for path in args.images if tables.image_size(path) is None]
     if bad and not args.skip_bad:

@@ -13,7 +13,7 @@ import jax
 import numpy as np
 import pytest
 
-from pcjax import evaluation, model, protocols
+from pcjax import evaluation, limits, model, protocols
 from pcjax.data import preprocess_crop, synthetic
 from pcjax.data import table as tables
 
@@ -522,3 +522,14 @@ def test_duplicated_rows_are_warned_with_a_count(capsys, weights, dataset, tmp_p
     code, printed, err = run_eval(capsys, weights, dataset, tmp_path / "out", "--classes", "nothing", dataset=path)
     assert f"warning: {path}: {tables.num_rows(table)} rows repeat an earlier row exactly" in printed
     one_line_error(code, err, "unknown class 'nothing'")
+
+
+def test_the_crop_size_is_resolved_once_when_the_weights_load(tmp_path):
+    params, state = model.init(jax.random.PRNGKey(1), "resnet18")
+    plain, sized = tmp_path / "plain.safetensors", tmp_path / "sized.safetensors"
+    model.save(plain, params, state)
+    model.save(sized, params, state, metadata={"image_size": "48"})
+    assert evaluation.load_weights(str(plain))[2]["image_size"] == limits.DEFAULT_IMAGE_SIZE == 224
+    assert evaluation.load_weights(str(plain))[2]["image_size_stored"] is None
+    assert evaluation.load_weights(str(sized))[2]["image_size"] == 48
+    assert evaluation.load_weights(str(sized), 64)[2]["image_size"] == 64  # the option wins

@@ -122,7 +122,7 @@ def main(argv=None) -> int:
 def _run(args, argv, stop) -> int:
     try:
         check_output_path(args.out, {"--mcap": args.mcap, "--weights": args.weights})
-        params, state, info = evaluation.load_weights(args.weights)
+        params, state, info = evaluation.load_weights(args.weights, args.image_size)
         weights_meta = model.read_metadata(info["source"]) if os.path.isfile(info["source"]) else {}
         check_output_path(args.out, {"--weights": info["source"]})
     except (ValueError, OSError) as err:
@@ -131,7 +131,7 @@ def _run(args, argv, stop) -> int:
     if stop() is not None:
         print(f"interrupted by {signal_name(stop())} while loading the weights: no output written", file=sys.stderr)
         return 128 + stop()
-    image_size = args.image_size or info["image_size"] or 224
+    image_size = info["image_size"]
     metadata = {
         "pcjax.weights": {
             **weights_meta,
