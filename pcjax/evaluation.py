@@ -26,7 +26,7 @@ def load_weights(path: str, image_size: int | None = None):
     limits.DEFAULT_IMAGE_SIZE), "image_size_stored" (None when the weights record none)). Either container's
     parameters pass model.check_parameters (keys, shapes, float or integer, finite) and its image_size
     limits.image_size, each error naming the file."""
-    from pcjax import checkpoint, limits, model, resnet
+    from pcjax import checkpoint, limits, model
 
     if os.path.isdir(path):
         folder = path if os.path.isfile(os.path.join(path, checkpoint.META)) else checkpoint.latest(path)
@@ -50,7 +50,7 @@ def load_weights(path: str, image_size: int | None = None):
         raise ValueError(f"{info['source']}: holds no viewpoint head (an encoder only, e.g. converted MoCo weights)")
     if "encoder" not in params:
         raise ValueError(f"{info['source']}: holds no encoder (a viewpoint head only)")
-    info["arch"] = resnet.arch_of(params["encoder"])
+    info["arch"] = model.encoder_arch(params["encoder"])
     info["image_size_stored"] = info["image_size"]
     info["image_size"] = image_size or info["image_size"] or limits.DEFAULT_IMAGE_SIZE
     return params, state, info
