@@ -229,16 +229,17 @@ def test_skip_bad_trains_around_bad_rows_and_counts_them(dataset, env, reference
     assert records(out, "epoch")[-1]["replaced_samples"] >= 1
 
 
-@pytest.mark.slow
-def test_parameters_that_overflow_in_the_update_stop_the_run_with_exit_3(dataset, env, reference_run, tmp_path):
-    # lr 1e39 is a finite float but infinite in the float32 optimiser state: the first update makes the weights
-    # infinite while its loss and gradient were finite. The rates live in the optimiser state: the same program.
+def test_a_learning_rate_infinite_in_float32_is_refused_before_the_run(dataset, env, tmp_path):
+    # lr 1e39 is a finite Python float but infinite in the float32 optimiser state: it used to make the weights
+    # infinite in the first update (exit 3). Every float option must now be finite in float32 (pcjax.limits), so it
+    # is a bad command line; no float32-finite rate overflows the weights in one Adam step (|update| <= lr), and the
+    # check of the parameters after an update is tested with a fake step in test_reliability.py.
     out = tmp_path / "run"
     args = ["--data-root", dataset, *TINY, "--no-eval", "--out", str(out), "--lr", "1e39", "--lr-feat", "1e39"]
     process = launch([*args, "--steps", "1"], env, tmp_path / "log")
-    assert process.wait(timeout=600) == 3, (tmp_path / "log").read_text()
-    assert "non-finite parameters after the update at step 1 " in (tmp_path / "log").read_text()
-    assert checkpoint.latest(out) is None and not (out / "weights.safetensors").exists()
+    assert process.wait(timeout=600) == 2, (tmp_path / "log").read_text()
+    assert (tmp_path / "log").read_text().startswith("error: --lr must be a finite number, got 1e+39")
+    assert not out.exists()
 
 
 @pytest.fixture
