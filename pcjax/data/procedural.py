@@ -18,6 +18,7 @@ Classes whose renderings are nearly unchanged by a rotation (`SYMMETRY_ROTATIONS
 measured by `symmetry_score`; `catalogue(seed, classes)` returns the kept classes with their scores.
 """
 
+import contextlib
 import dataclasses
 import functools
 import math
@@ -353,14 +354,24 @@ def _score(template: Template, index: int) -> dict:
     return symmetry_score(instance_mesh(template, 0), seed=index)
 
 
-def _map(function, tasks, workers: int) -> list:
-    """[function(*task)] in order, in `workers` spawned processes when workers > 1."""
-    if workers <= 1 or len(tasks) <= 1:
-        return [function(*task) for task in tasks]
+@contextlib.contextmanager
+def _pool(workers: int):
+    """A pool of `workers` spawned processes for the whole of a call, or None for one process (the spawning costs
+    about a second a process: once, not once per batch)."""
+    if workers <= 1:
+        yield None
+        return
     import multiprocessing
 
-    with multiprocessing.get_context("spawn").Pool(min(workers, len(tasks))) as pool:
-        return pool.starmap(function, tasks)
+    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+        yield pool
+
+
+def _map(pool, function, tasks) -> list:
+    """[function(*task)] in order, in `pool` when there is one."""
+    if pool is None or len(tasks) <= 1:
+        return [function(*task) for task in tasks]
+    return pool.starmap(function, tasks)
 
 
 def default_workers() -> int:
@@ -386,23 +397,24 @@ def generate(seed: int = DEFAULT_SEED, classes: int = DEFAULT_CLASSES, workers: 
     rng = np.random.default_rng([seed, 5])
     kept, seen, drawn = [], set(), 0
     batch = max(1, 4 * workers)
-    while len(kept) < classes:
-        if drawn > _MAX_TRIES * classes:
-            raise RuntimeError(f"only {len(kept)} acceptable templates in {drawn} candidates (seed {seed})")
-        candidates = []
-        for _ in range(batch):
-            candidates.append(_random_template(rng, f"candidate{drawn}", (seed, drawn)))
-            drawn += 1
-        fresh = [t for t in candidates if _structure(t) not in seen]
-        scores = dict(zip(fresh, _map(_score, [(t, t.key[1]) for t in fresh], workers), strict=True))
-        for template in candidates:
-            if len(kept) == classes or _structure(template) in seen or template not in scores:
-                continue
-            if min(scores[template].values()) < MIN_SYMMETRY_SCORE:
-                continue
-            seen.add(_structure(template))
-            named = dataclasses.replace(template, name=names[len(kept)])
-            kept.append(ProceduralClass(named, tuple(scores[template].items())))
+    with _pool(workers) as pool:
+        while len(kept) < classes:
+            if drawn > _MAX_TRIES * classes:
+                raise RuntimeError(f"only {len(kept)} acceptable templates in {drawn} candidates (seed {seed})")
+            candidates = []
+            for _ in range(batch):
+                candidates.append(_random_template(rng, f"candidate{drawn}", (seed, drawn)))
+                drawn += 1
+            fresh = [t for t in candidates if _structure(t) not in seen]
+            scores = dict(zip(fresh, _map(pool, _score, [(t, t.key[1]) for t in fresh]), strict=True))
+            for template in candidates:
+                if len(kept) == classes or _structure(template) in seen or template not in scores:
+                    continue
+                if min(scores[template].values()) < MIN_SYMMETRY_SCORE:
+                    continue
+                seen.add(_structure(template))
+                named = dataclasses.replace(template, name=names[len(kept)])
+                kept.append(ProceduralClass(named, tuple(scores[template].items())))
     used = max(k.template.key[1] for k in kept) + 1  # candidates drawn up to the last kept one
     return tuple(kept), used - classes
 
