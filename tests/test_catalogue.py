@@ -10,7 +10,8 @@ from pcjax.experiments import catalogue
 
 
 def test_catalogue_lists_every_class_with_its_scores_and_draws_fronts_at_azimuth_0(tmp_path):
-    assert catalogue.main(["--out", str(tmp_path), "--classes", "5", "--images", "6", "--size", "32", "--workers", "1"]) == 0
+    args = ["--out", str(tmp_path), "--classes", "5", "--images", "6", "--size", "32", "--workers", "1"]
+    assert catalogue.main(args) == 0
     kept, rejected = procedural.generate(0, 5)
     text = (tmp_path / "catalogue.md").read_text()
     rows = [line for line in text.splitlines() if line.startswith("| b") or line.startswith("| n")]
