@@ -78,3 +78,15 @@ def test_differences_are_paired_by_seed_with_their_standard_error():
     diff = other - base
     assert n == 5 and mean == pytest.approx(diff.mean()) and se == pytest.approx(diff.std(ddof=1) / np.sqrt(5))
     assert "angle only" not in ablation.differences(results, "novel")
+
+
+def test_report_only_tabulates_the_finished_runs_and_names_the_missing_ones(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(training, "train", fake_train(calls))
+    plan = ablation.run_configs(RECIPES["demo"], str(tmp_path), seeds=1)
+    fake_train(calls)(plan[0][2], None)  # only "angle only", seed 0 has finished
+    calls.clear()
+    table = ablation.run_ablation(RECIPES["demo"], str(tmp_path), seeds=1, say=lambda text: None, train=False)
+    assert not calls and list(table) == ["angle only"]
+    text = (tmp_path / "ablation.md").read_text()
+    assert "| angle only | 1 |" in text and "Not run yet (5 of 6 runs): angle + InfoNCE, seed 0;" in text

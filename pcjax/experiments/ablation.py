@@ -200,9 +200,10 @@ def curves_plot(path: str, plan: list) -> None:
     save_figure_png(fig, path)
 
 
-def run_ablation(base: configs.TrainConfig, out: str, seeds: int, say=print) -> dict:
+def run_ablation(base: configs.TrainConfig, out: str, seeds: int, say=print, train: bool = True) -> dict:
     """Train every unfinished run of the plan (resuming an interrupted one), then write the table and plots.
-    Returns the aggregated table."""
+    train=False writes them from the finished runs only, naming the missing ones under the table (a partial
+    ablation). Returns the aggregated table."""
     from pcjax import evaluation, training
     from pcjax.files import atomic_write_bytes, atomic_write_json
     from pcjax.runlog import RunLog, format_duration
@@ -210,7 +211,7 @@ def run_ablation(base: configs.TrainConfig, out: str, seeds: int, say=print) -> 
     plan = run_configs(base, out, seeds)
     started = time.perf_counter()
     for k, (variant, seed, config) in enumerate(plan, start=1):
-        if is_finished(config):
+        if is_finished(config) or not train:
             continue
         say(f"[{k}/{len(plan)}] {variant}, seed {seed} -> {config.run_folder}")
         log = RunLog(config.run_folder, True)
@@ -219,9 +220,12 @@ def run_ablation(base: configs.TrainConfig, out: str, seeds: int, say=print) -> 
         finally:
             log.close()
         say(f"  {format_duration(time.perf_counter() - started)} elapsed")
-    results = {}
-    for variant, _, config in plan:
-        results.setdefault(variant, []).append(run_results(config))
+    results, missing = {}, []
+    for variant, seed, config in plan:
+        if is_finished(config):
+            results.setdefault(variant, []).append(run_results(config))
+        else:
+            missing.append(f"{variant}, seed {seed}")
     table = aggregate(results)
     paper = evaluation.read_paper_tables().get("ablation_loss", {})
     heading = (
@@ -230,6 +234,8 @@ def run_ablation(base: configs.TrainConfig, out: str, seeds: int, say=print) -> 
         + f", {seeds} seed(s) per variant; paper: Pascal3D+ and Pix3D (Table 5)."
     )
     text = markdown(table, paper, heading, results)
+    if missing:
+        text += f"\nNot run yet ({len(missing)} of {len(plan)} runs): " + "; ".join(missing) + ".\n"
     atomic_write_bytes(os.path.join(out, "ablation.md"), text.encode())
     atomic_write_json(
         os.path.join(out, "ablation.json"), {"table": table, "results": results, "config": base.as_dict()}
@@ -247,6 +253,9 @@ def main(argv=None) -> int:
     parser.add_argument("--seeds", type=int_at_least(1), help=f"seeds per variant (default {SEEDS}; --quick: 1)")
     parser.add_argument("--epochs", type=int_at_least(1), help="epochs of every run (default: the recipe's)")
     parser.add_argument("--quick", action="store_true", help=f"1 seed, {QUICK_EPOCHS} epochs: a check that it runs")
+    parser.add_argument(
+        "--report-only", action="store_true", help="train nothing: the table and plots of the finished runs so far"
+    )
     args = parser.parse_args(argv)
     seeds = args.seeds or (1 if args.quick else SEEDS)
     recipe = configs.RECIPES[args.recipe]
@@ -255,7 +264,7 @@ def main(argv=None) -> int:
         parser.error("--seeds and --epochs must be >= 1")
     base = with_epochs(recipe, epochs)
     try:
-        run_ablation(base, args.out, seeds)
+        run_ablation(base, args.out, seeds, train=not args.report_only)
     except (ValueError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
