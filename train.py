@@ -1,6 +1,6 @@
 """Train PoseContrast (angle loss + PoseNCE) with a jit-compiled step pmapped over the local devices.
 
-    python train.py                                   # the demo: procedural 100-class benchmark, small model, ~10 min
+    python train.py                                   # the demo: procedural 100-class benchmark, small model, ~20 min
     python train.py --recipe pascal3d --data-root data/Pascal3D --init moco_v2.safetensors --out runs/p3d
     python train.py --recipe objectnet3d-zero-shot --data-root data/ObjectNet3D --init moco_v2.safetensors
     python train.py --dataset path/to/table.csv --data-root path/to/images --arch resnet18 --image-size 96

@@ -163,8 +163,8 @@ def flag_of(f: dataclasses.Field) -> str:
 PAPER = TrainConfig()
 RECIPES = {
     # ResNet-18 from scratch on the built-in procedural benchmark (80 base classes train, 20 novel ones never seen)
-    # at 32 px, a higher learning rate for random weights, lr / 10 for the last 3 of 13 epochs; about 10 minutes on
-    # 2 CPU cores with the rendering of the set (docs/demo.md has the runs behind it).
+    # at 32 px, a higher learning rate for random weights, lr / 10 for the last 3 of 13 epochs; 20 minutes on a
+    # 2-core 2.0 GHz Xeon, the rendering of the set included (docs/demo.md has the runs and the timing).
     "demo": dataclasses.replace(
         PAPER,
         dataset="procedural",
