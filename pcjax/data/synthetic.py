@@ -353,29 +353,16 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     progress = Progress(args.images, label="rendering", every_s=2.0)
     try:
+        common = {"images": args.images, "seed": args.seed, "size": args.size, "overwrite": args.overwrite}
         if args.procedural:
             from pcjax.data import procedural
 
+            workers = procedural.default_workers()
             path = procedural.build_dataset(
-                args.out,
-                images=args.images,
-                seed=args.seed,
-                classes=args.procedural,
-                size=args.size,
-                overwrite=args.overwrite,
-                progress=progress,
-                workers=procedural.default_workers(),
+                args.out, classes=args.procedural, progress=progress, workers=workers, **common
             )
         else:
-            path = build_dataset(
-                args.out,
-                images=args.images,
-                seed=args.seed,
-                size=args.size,
-                val_fraction=args.val_fraction,
-                overwrite=args.overwrite,
-                progress=progress,
-            )
+            path = build_dataset(args.out, val_fraction=args.val_fraction, progress=progress, **common)
     except (ValueError, FileExistsError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
