@@ -96,16 +96,16 @@ def aggregate(results: dict) -> dict:
     return table
 
 
-def differences(results: dict, group: str, metric: str = "acc30") -> dict:
-    """{variant: (mean, standard error, n)} of the per-seed difference variant − BASELINE on `group` (paired by
-    seed: both runs saw the same initial weights and data order); SE = std(ddof 1)/√n, NaN for n < 2."""
-    base = results.get(BASELINE, [])
+def differences(results: dict, group: str, metric: str = "acc30", baseline: str = BASELINE) -> dict:
+    """{variant: (mean, standard error, n)} of the per-seed difference variant − `baseline` on `group` (paired by
+    seed: both runs saw the same data order and head initialisation); SE = std(ddof 1)/√n, NaN for n < 2."""
+    base = results.get(baseline, [])
     out = {}
     for variant, runs in results.items():
         pairs = [
             r[group][metric] - b[group][metric] for r, b in zip(runs, base, strict=False) if group in r and group in b
         ]
-        if variant != BASELINE and pairs:
+        if variant != baseline and pairs:
             values = np.array(pairs, np.float64)
             se = float(values.std(ddof=1) / np.sqrt(values.size)) if values.size > 1 else float("nan")
             out[variant] = (float(values.mean()), se, int(values.size))
@@ -167,9 +167,10 @@ def bar_plot(path: str, table: dict) -> None:
     save_figure_png(fig, path)
 
 
-def curves_plot(path: str, plan: list) -> None:
-    """Validation Acc30 (class mean) per epoch of every finished run, one colour per variant, one panel per
-    evaluation group recorded every epoch (val_acc30_<group>; else all validation classes) -> PNG."""
+def curves_plot(path: str, plan: list, names=VARIANTS) -> None:
+    """Validation Acc30 (class mean) per epoch of every run of `plan` [(name, seed, TrainConfig)] so far, one colour
+    per name of `names`, one panel per evaluation group recorded every epoch (val_acc30_<group>; else all validation
+    classes) -> PNG."""
     from pcjax.files import save_figure_png
     from pcjax.report import pyplot
     from pcjax.runlog import read_jsonl
@@ -185,7 +186,7 @@ def curves_plot(path: str, plan: list) -> None:
     keys = keys or ["val_acc30"]
     plt = pyplot()
     fig, axes = plt.subplots(1, len(keys), figsize=(7 * len(keys), 4.5), squeeze=False)
-    colours = {variant: f"C{k}" for k, variant in enumerate(VARIANTS)}
+    colours = {name: f"C{k}" for k, name in enumerate(names)}
     for ax, key in zip(axes[0], keys, strict=True):
         for variant, seed, epochs in runs:
             if epochs:
