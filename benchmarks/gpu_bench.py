@@ -178,7 +178,7 @@ def run_jax(steps):
 
 def _torch_step(b, precision):
     """run(): one step of the PyTorch recipe on the GPU (bf16: autocast + channels_last), warmed up."""
-    from tests.support.torch_models import random_head, random_resnet
+    from reference.torch_models import random_head, random_resnet
 
     encoder = random_resnet(ARCH, seed=0)
     models = (encoder, random_head(encoder.feature_dim, seed=1))
@@ -192,7 +192,7 @@ def _torch_step(b, precision):
 def _torch_inference(b, precision):
     import torch
 
-    from tests.support.torch_models import random_head, random_resnet
+    from reference.torch_models import random_head, random_resnet
 
     encoder = random_resnet(ARCH, seed=0).cuda().eval()
     head = random_head(encoder.feature_dim, seed=1).cuda().eval()

@@ -91,8 +91,8 @@ def rss_probe(args) -> dict:
         import torch
 
         torch.set_num_threads(os.cpu_count() or 1)
-        from tests.support.torch_models import ResNet
-        from tests.support.torch_models import random_head as head_of
+        from reference.torch_models import ResNet
+        from reference.torch_models import random_head as head_of
 
         encoder = ResNet(args.arch)
         models = (encoder, head_of(encoder.feature_dim, seed=1))

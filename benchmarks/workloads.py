@@ -3,7 +3,7 @@
 Train step: the paper's recipe on B originals (3B views [original, flipped, rotated] through encoder + head, angle
 loss on them, B positives through the encoder, PoseNCE, backward, Adam with L2 weight decay on encoder and head).
 pcjax runs `pcjax.train_step.recipe_step` (what `train.py` runs: pmapped over the local devices, one on a CPU);
-PyTorch runs tests/support/torch_recipe.py's `torch_step`, the reference's semantics written independently.
+PyTorch runs reference/torch_recipe.py's `torch_step`, the reference's semantics written independently.
 Inference: eval mode, encoder + head on B preprocessed crops. pcjax runs `pcjax.model.predict` on the batch-norm-
 folded trees (`pcjax.fold.fold_model`, what `evaluate.py` does by default); PyTorch runs the same modules eagerly in
 NCHW, in channels_last, and as `torch.jit.freeze(torch.jit.trace(...))`.
@@ -11,7 +11,7 @@ NCHW, in channels_last, and as `torch.jit.freeze(torch.jit.trace(...))`.
 MoCo v2 step: one pretraining update on B images (two views each: the query encoder forward and backward, the
 momentum update and forward of the key encoder, the loss against a queue of K keys, SGD, the enqueue). pcjax runs
 `pcjax.moco.shared_pmap_step` (what `python -m pcjax.pretrain` runs, pmapped over the local devices); PyTorch runs
-tests/support/torch_moco.py's `moco_step`, the official step's semantics, with shuffle-BN over as many simulated
+reference/torch_moco.py's `moco_step`, the official step's semantics, with shuffle-BN over as many simulated
 devices as JAX has.
 
 Every builder returns a zero-argument callable that runs one repetition to completion (results synchronised).
@@ -48,10 +48,10 @@ def recipe_batch(b: int, size: int, seed: int = 0) -> dict:
 
 
 def torch_models(arch: str, seed: int = 0):
-    """(encoder, head) torch modules with seeded random weights (tests/support/torch_models.py)."""
+    """(encoder, head) torch modules with seeded random weights (reference/torch_models.py)."""
     import torch
 
-    from tests.support.torch_models import random_head, random_resnet
+    from reference.torch_models import random_head, random_resnet
 
     torch.set_num_threads(os.cpu_count() or 1)
     encoder = random_resnet(arch, seed=seed)
@@ -60,7 +60,7 @@ def torch_models(arch: str, seed: int = 0):
 
 def jax_trees(encoder, head):
     """The torch modules' weights as pcjax (params, state)."""
-    from tests.support.torch_recipe import torch_trees
+    from reference.torch_recipe import torch_trees
 
     return torch_trees(encoder, head)
 
@@ -111,7 +111,7 @@ def torch_train_step(
 
     import torch
 
-    from tests.support.torch_recipe import torch_batch, torch_step
+    from reference.torch_recipe import torch_batch, torch_step
 
     encoder, head = models if models is not None else torch_models(arch)
     memory_format = torch.channels_last if channels_last else torch.contiguous_format
@@ -175,7 +175,7 @@ def torch_inference(arch: str, size: int, b: int, *, mode: str = "eager", models
     """run() computes the head outputs of b crops: mode "eager" (NCHW), "channels_last" or "jit.freeze"."""
     import torch
 
-    from tests.support.torch_recipe import torch_batch
+    from reference.torch_recipe import torch_batch
 
     encoder, head = models if models is not None else torch_models(arch)
     predictor = _TorchPredictor(encoder.eval(), head.eval())
@@ -203,10 +203,10 @@ def torch_inference(arch: str, size: int, b: int, *, mode: str = "eager", models
 
 
 def moco_models(arch: str, queue: int, seed: int = 0, dim: int = 128):
-    """A torch MoCo module (tests/support/torch_moco.py) with seeded random weights, queue and pointer."""
+    """A torch MoCo module (reference/torch_moco.py) with seeded random weights, queue and pointer."""
     import torch
 
-    from tests.support.torch_moco import MoCo, randomize_moco_
+    from reference.torch_moco import MoCo, randomize_moco_
 
     torch.set_num_threads(os.cpu_count() or 1)
     return randomize_moco_(MoCo(arch, dim=dim, K=queue), seed)
@@ -226,7 +226,7 @@ def jax_moco_step(arch: str, size: int, b: int, queue: int, module=None):
 
     from pcjax import moco
     from pcjax import train_step as ts
-    from tests.support.torch_moco import moco_trees
+    from reference.torch_moco import moco_trees
 
     devices = jax.local_devices()
     params, state = moco_trees(module if module is not None else moco_models(arch, queue))
@@ -253,7 +253,7 @@ def torch_moco_step(arch: str, size: int, b: int, queue: int, module=None):
     import torch
 
     from pcjax import moco
-    from tests.support.torch_moco import moco_sgd, moco_step, nchw
+    from reference.torch_moco import moco_sgd, moco_step, nchw
 
     module = module if module is not None else moco_models(arch, queue)
     optimizer = moco_sgd(module, moco.default_lr(b))

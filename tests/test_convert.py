@@ -1,6 +1,6 @@
 """convert/: torch checkpoints in every supported layout -> pcjax trees -> torch, checked against torch models.
 
-Checkpoints are built here from tests/support/torch_models.py with random weights and random batch-norm statistics.
+Checkpoints are built here from reference/torch_models.py with random weights and random batch-norm statistics.
 Most checks use resnet18 at 64x64 (cheap); one checks resnet50 in the MoCo v2 layout.
 """
 
@@ -21,7 +21,7 @@ from convert.__main__ import main
 from convert.verify import compare
 from pcjax import model as pc_model
 from pcjax import resnet as pc_resnet
-from tests.support.torch_models import decode_reference, random_head, random_resnet
+from reference.torch_models import decode_reference, random_head, random_resnet
 
 RTOL = 1e-4  # max |jax - torch| / max |torch|
 STATE_LEAVES = ("running_mean", "running_var", "num_batches_tracked")
@@ -418,9 +418,7 @@ def test_saving_a_broken_tree_names_the_problem(files, tmp_path):
 def test_verify_is_small_for_a_good_conversion_and_catches_a_bad_one(files, nets):
     conversion = convert.read_torch_checkpoint(files["posecontrast"])
     images = torch.randn(2, 3, 32, 32)
-    with (
-        torch.no_grad()
-    ):  # the verifier's functional torch model is itself checked against tests/support/torch_models.py
+    with torch.no_grad():  # the verifier's functional torch model is itself checked against reference/torch_models.py
         assert (
             max_rel(torch_reference.resnet_features(conversion.torch["encoder"], images), nets[0].features(images))
             < 1e-6

@@ -1,5 +1,5 @@
 """pcjax.moco against independent references: the three functions against numpy / torch, and whole MoCo v2 steps
-against tests/support/torch_moco.py (a plain torch version of the official step) on the same weights and inputs,
+against reference/torch_moco.py (a plain torch version of the official step) on the same weights and inputs,
 on one device and with shuffle-BN over two."""
 
 import copy
@@ -12,7 +12,7 @@ import torch.nn.functional as F
 
 from pcjax import moco, model
 from pcjax import train_step as ts
-from tests.support.torch_moco import (
+from reference.torch_moco import (
     MoCo,
     moco_sgd,
     moco_step,

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from pcjax import head, model, resnet
-from tests.support.torch_models import BaselineEstimator, ResNet, random_head, random_resnet
+from reference.torch_models import BaselineEstimator, ResNet, random_head, random_resnet
 
 REL = 1e-4  # eval-mode float32 outputs, relative to the largest output magnitude
 

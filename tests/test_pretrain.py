@@ -17,8 +17,8 @@ from pcjax.pretrain.__main__ import main
 from pcjax.pretrain.config import PretrainConfig
 from pcjax.pretrain.run import TORCH_CHECKPOINT, WEIGHTS, pretrain
 from pcjax.runlog import RunLog
-from tests.support.torch_moco import MoCo, moco_sgd
-from tests.support.torch_models import ResNet
+from reference.torch_moco import MoCo, moco_sgd
+from reference.torch_models import ResNet
 
 SMALL = dict(arch="resnet18", image_size=32, queue=16, bs=8, epochs=2, workers=0, dim=16)
 

@@ -1,4 +1,4 @@
-"""The training step against a PyTorch version of the reference recipe (tests/support/torch_recipe.py), across devices,
+"""The training step against a PyTorch version of the reference recipe (reference/torch_recipe.py), across devices,
 frozen and in bf16."""
 
 import functools
@@ -12,8 +12,8 @@ import torch
 
 from pcjax import model
 from pcjax import train_step as ts
-from tests.support.torch_models import random_head, random_resnet
-from tests.support.torch_recipe import torch_batch, torch_step, torch_trees
+from reference.torch_models import random_head, random_resnet
+from reference.torch_recipe import torch_batch, torch_step, torch_trees
 
 ARCH, SIZE, B = "resnet18", 32, 4
 LR, LR_FEAT = 1e-3, 5e-4

@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from tests.support.torch_models import ResNet, randomize_
+from reference.torch_models import ResNet, randomize_
 
 _BN_BUFFERS = ("running_mean", "running_var", "num_batches_tracked")
 
