@@ -6,6 +6,7 @@ the benchmarks) exits with one line on stderr when something is wrong, never a u
 """
 
 import argparse
+import dataclasses
 import os
 
 from pcjax import limits
@@ -73,3 +74,54 @@ def check_outputs_apart(outputs, inputs) -> None:
             if same or (folder and source.startswith(target.rstrip(os.sep) + os.sep)):
                 where = "is" if same else "holds"
                 raise ValueError(f"{out_label} {out} {where} the input {in_label} {path}: choose another output")
+
+
+# ------------------------------------------------------------------------ options declared once, as dataclass fields
+
+
+def option(default=dataclasses.MISSING, help: str = "", *, check=None, choices=None, flag=None, nargs=None, **extra):
+    """A dataclass field that is also a command-line option (`add_field_options`): its help, its check (value ->
+    True or a message), its choices, a custom flag name and nargs ("+": a list, each element checked); `extra`
+    metadata rides along (TrainConfig's `trajectory`). No default: a required option; a list default is copied."""
+    meta = {"help": help, "check": check, "choices": choices, "flag": flag, "nargs": nargs, **extra}
+    if isinstance(default, list):
+        return dataclasses.field(default_factory=default.copy, metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def at_least(low):
+    """Field check: value >= low."""
+    return lambda v: v >= low or f"must be >= {low}"
+
+
+def above(low):
+    """Field check: value > low."""
+    return lambda v: v > low or f"must be > {low}"
+
+
+def flag_of(f: dataclasses.Field) -> str:
+    """The command-line flag of an `option` field: --data-root for data_root."""
+    return f.metadata["flag"] or "--" + f.name.replace("_", "-")
+
+
+def check_fields(options) -> None:
+    """ValueError naming the flag of the first field of a dataclass of `option` fields (TrainConfig, the pretraining
+    config, EvaluateOptions) whose value fails its check or choices, or is a float that is not finite in float32; a
+    list's check and choices apply to each of its elements."""
+    for f in dataclasses.fields(options):
+        value = getattr(options, f.name)
+        for item in value if isinstance(value, list | tuple) else [value]:
+            _check_value(f, item)
+
+
+def _check_value(f: dataclasses.Field, value) -> None:
+    check, choices = f.metadata["check"], f.metadata["choices"]
+    if value is None:
+        return
+    if isinstance(value, float) and not limits.finite_float32(value):  # 1e39 is infinite in float32
+        raise ValueError(f"{flag_of(f)} must be a finite number, got {value!r}")
+    if choices is not None and value not in choices:
+        raise ValueError(f"{flag_of(f)} must be one of {', '.join(choices)}, got {value!r}")
+    verdict = check(value) if check is not None else True
+    if verdict is not True:
+        raise ValueError(f"{flag_of(f)} {verdict}, got {value!r}")

@@ -7,12 +7,15 @@ generated from these fields, so adding an option touches this file only.
 
 import dataclasses
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
+from pcjax.cli import above as _above
+from pcjax.cli import at_least as _at_least
+from pcjax.cli import check_fields, option
+from pcjax.cli import flag_of as flag_of  # re-exported: the flag of a TrainConfig field
 from pcjax.limits import (
     DEFAULT_IMAGE_SIZE,
     MIN_IMAGE_SIZE,
-    finite_float32,
 )  # the range rules of every boundary (pcjax.limits)
 from pcjax.model import BACKBONES
 from pcjax.train_step import StepConfig
@@ -22,20 +25,10 @@ WEIGHTINGS = ("linear", "sqrt", "square", "sin", "sinsin")
 PRECISIONS = ("f32", "bf16")
 
 
-def _at_least(low):
-    return lambda v: v >= low or f"must be >= {low}"
-
-
-def _above(low):
-    return lambda v: v > low or f"must be > {low}"
-
-
 def _option(default, help: str, *, check=None, choices=None, trajectory=False, flag=None):
-    """A dataclass field carrying its command-line help, check (value -> True or a message), choices, whether it
-    shapes the run's trajectory (resume refuses a change) and a custom flag name. Every float must be finite
-    besides (TrainConfig.__post_init__)."""
-    meta = {"help": help, "check": check, "choices": choices, "trajectory": trajectory, "flag": flag}
-    return field(default=default, metadata=meta)
+    """A command-line option field (pcjax.cli.option) that also says whether it shapes the run's trajectory (resume
+    refuses a change). Every float must be finite besides (TrainConfig.__post_init__)."""
+    return option(default, help, check=check, choices=choices, flag=flag, trajectory=trajectory)
 
 
 @dataclass(frozen=True)
@@ -136,28 +129,6 @@ class TrainConfig:
             freeze_encoder=self.lr_feat == 0,
             precision=self.precision,
         )
-
-
-def check_fields(options) -> None:
-    """ValueError naming the flag of the first field of a dataclass of `_option` fields (TrainConfig, the
-    pretraining config) whose value fails its check or choices, or is a float that is not finite in float32."""
-    for f in dataclasses.fields(options):
-        value = getattr(options, f.name)
-        check, choices = f.metadata["check"], f.metadata["choices"]
-        if value is None:
-            continue
-        if isinstance(value, float) and not finite_float32(value):  # 1e39 is infinite in float32
-            raise ValueError(f"{flag_of(f)} must be a finite number, got {value!r}")
-        if choices is not None and value not in choices:
-            raise ValueError(f"{flag_of(f)} must be one of {', '.join(choices)}, got {value!r}")
-        verdict = check(value) if check is not None else True
-        if verdict is not True:
-            raise ValueError(f"{flag_of(f)} {verdict}, got {value!r}")
-
-
-def flag_of(f: dataclasses.Field) -> str:
-    """The command-line flag of a TrainConfig field: --data-root for data_root."""
-    return f.metadata["flag"] or "--" + f.name.replace("_", "-")
 
 
 PAPER = TrainConfig()
