@@ -27,6 +27,7 @@ _FUNCTIONS = {
 _MODULES = (
     "nn",
     "resnet",
+    "backbones",
     "head",
     "model",
     "geometry",

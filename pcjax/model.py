@@ -1,6 +1,6 @@
-"""The full viewpoint model: ResNet encoder + PoseContrast head, prediction, and weights files.
+"""The full viewpoint model: a registered encoder (ResNet) + PoseContrast head, prediction, and weights files.
 
-params = {"encoder": resnet params, "head": head params}; state likewise (batch-norm statistics).
+params = {"encoder": encoder params, "head": head params}; state likewise (batch-norm statistics).
 Weights files are safetensors with flat dotted keys (`params.encoder.layer1.0.conv1.weight`,
 `state.head.compress.1.running_mean`), arrays in JAX layout, and string metadata.
 """
@@ -12,48 +12,62 @@ import jax.numpy as jnp
 import numpy as np
 
 from pcjax import head, resnet
+from pcjax.backbones import Backbone
 from pcjax.files import atomic_write_bytes
 from pcjax.pose import decode_bins
 
 FORMAT = "pcjax-weights-v1"
 
-# Encoder architectures: name -> module with init(key, arch), apply(params, state, x, *, train, axis_name),
-# feature_dim(arch) and arch_of(params) (None for a tree of another family). A new backbone is one entry here.
-BACKBONES = {arch: resnet for arch in resnet.ARCHS}
+# Encoder architectures: name -> the Backbone record of its family (pcjax.backbones: init, apply, feature_dim,
+# arch_of, the batch-norm fold map, the torch names). A new backbone is a record and its entries here.
+BACKBONES = {arch: resnet.BACKBONE for arch in resnet.ARCHS}
 
 
-def backbone(arch: str):
-    """The module implementing encoder `arch`; ValueError naming the known ones."""
+def backbone(arch: str) -> Backbone:
+    """The record of encoder `arch`'s family; ValueError naming the known architectures."""
     if arch not in BACKBONES:
         raise ValueError(f"unknown architecture {arch!r}; expected one of {', '.join(BACKBONES)}")
     return BACKBONES[arch]
 
 
+def families() -> tuple:
+    """The distinct Backbone records of BACKBONES, in registration order."""
+    return tuple(dict.fromkeys(BACKBONES.values()))
+
+
 def encoder_arch(encoder_params) -> str:
-    """Name of the architecture an encoder params tree holds; ValueError when no backbone recognises it."""
-    for module in dict.fromkeys(BACKBONES.values()):
+    """Name of the architecture an encoder params tree holds. ValueError: what the tree holds when a family
+    recognises it but has no such architecture, else that no family recognises it."""
+    return first_arch((family, encoder_params) for family in families())
+
+
+def first_arch(candidates) -> str:
+    """The architecture the first family recognising its tree names, over (Backbone, tree) pairs; ValueError as
+    encoder_arch's."""
+    unnamed = []
+    for family, tree in candidates:
         try:
-            arch = module.arch_of(encoder_params)
-        except (KeyError, TypeError, IndexError, AttributeError):  # a tree of another shape (checked later)
+            return family.arch_of(tree)
+        except (KeyError, TypeError, IndexError, AttributeError):  # a tree of another family
             continue
-        if arch is not None:
-            return arch
-    raise ValueError("encoder weights of no known architecture")
+        except ValueError as err:  # this family, a variant it does not build
+            unnamed.append(str(err))
+    raise ValueError(f"encoder weights of no known architecture{f': {unnamed[0]}' if unnamed else ''}")
 
 
 def init(key, arch: str = "resnet50"):
     """Random encoder (reference init) + head sized to the encoder's feature width. Returns (params, state)."""
-    module = backbone(arch)
+    family = backbone(arch)
     ekey, hkey = jax.random.split(key)
-    enc_params, enc_state = module.init(ekey, arch)
-    head_params, head_state = head.init(hkey, module.feature_dim(arch))
+    enc_params, enc_state = family.init(ekey, arch)
+    head_params, head_state = head.init(hkey, family.feature_dim(arch))
     return {"encoder": enc_params, "head": head_params}, {"encoder": enc_state, "head": head_state}
 
 
 def features(params, state, images, *, train: bool = False, axis_name=None):
     """images (N, H, W, 3) -> (encoder features (N, D), new_state with the encoder entry updated)."""
-    module = BACKBONES[encoder_arch(params["encoder"])]
-    feats, enc_state = module.apply(params["encoder"], state["encoder"], images, train=train, axis_name=axis_name)
+    family = BACKBONES[encoder_arch(params["encoder"])]
+    feats, enc_state = family.apply(params["encoder"], state["encoder"], images, train=train, axis_name=axis_name)
     return feats, {**state, "encoder": enc_state}
 
 

@@ -8,6 +8,7 @@ pytree (block type from the keys, depth from the number of blocks), never passed
 import jax
 
 from pcjax import nn
+from pcjax.backbones import Backbone
 
 ARCHS = {
     "resnet18": ("basic", (2, 2, 2, 2)),
@@ -17,6 +18,8 @@ ARCHS = {
 }
 EXPANSION = {"basic": 1, "bottleneck": 4}
 STAGES = ("layer1", "layer2", "layer3", "layer4")
+# conv name -> the BatchNorm after it, in the torchvision layout (downsample: "0" conv, "1" BN); for pcjax.fold
+BN_AFTER = {"conv1": "bn1", "conv2": "bn2", "conv3": "bn3", "0": "1"}
 
 
 def feature_dim(arch: str) -> int:
@@ -72,13 +75,15 @@ def init(key, arch: str = "resnet50"):
 
 
 def arch_of(params) -> str:
-    """Name of the architecture a params tree holds (resnet18/34/50/101)."""
+    """Name of the architecture a params tree holds (resnet18/34/50/101). KeyError for a tree with no block
+    layer1.0; ValueError naming the block type and stage depths (a stage absent: 0) when no architecture has them."""
     block = "bottleneck" if "conv3" in params["layer1"]["0"] else "basic"
-    depths = tuple(len(params[name]) for name in STAGES)
+    depths = tuple(len(params.get(name, {})) for name in STAGES)
     for name, spec in ARCHS.items():
         if spec == (block, depths):
             return name
-    raise ValueError(f"params hold a {block} ResNet with stage depths {depths}, not one of {sorted(ARCHS)}")
+    known = "; ".join(f"{name} ({kind} blocks {stages})" for name, (kind, stages) in ARCHS.items())
+    raise ValueError(f"a ResNet of {block} blocks {depths}, none of {known}")
 
 
 def _conv_bn(params, state, new_state, x, conv, bn, *, stride, padding, train, axis_name):
@@ -130,3 +135,6 @@ def apply(params, state, x, *, train: bool = False, axis_name=None):
                 params[name][b], state[name][b], y, stride=stride, train=train, axis_name=axis_name
             )
     return nn.global_avg_pool(y), new_state
+
+
+BACKBONE = Backbone(init=init, apply=apply, feature_dim=feature_dim, arch_of=arch_of, bn_after=BN_AFTER)
