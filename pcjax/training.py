@@ -12,18 +12,31 @@ the epoch checkpoint is written before validation, so a failed validation loses 
 """
 
 import contextlib
+import dataclasses
 import functools
+import hashlib
 import math
 import os
 import shutil
 import signal
 import threading
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 
-from pcjax import datasets, evaluation, report
-from pcjax.config import TrainConfig
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.experimental import multihost_utils
+
+from pcjax import checkpoint, datasets, evaluation, model, report
+from pcjax import train_step as ts
+from pcjax.cli import check_outputs_apart as apart
+from pcjax.config import TrainConfig, flag_of
+from pcjax.data import loader
+from pcjax.data import table as tables
 from pcjax.files import LOCK_FILE, atomic_write_json
+from pcjax.metrics import format_table
+from pcjax.pretrain.weights import load_init  # a pcjax weights file, or a torch checkpoint (MoCo) through convert/
 from pcjax.runlog import Progress, RunLog, format_duration, read_jsonl
 
 # What a run writes into its folder (and --overwrite deletes): files, the checkpoints folder, evaluate.py's reports
@@ -119,8 +132,6 @@ def prepare_run_folder(out: str, *, resume: bool, overwrite: bool) -> None:
 def check_outputs_apart(config: TrainConfig, *, overwrite: bool = False) -> None:
     """ValueError before any work when something the run writes (or --overwrite deletes) under its folder is one
     of its inputs, the table or the --init weights, symlinks resolved (pcjax.cli.check_outputs_apart)."""
-    from pcjax.cli import check_outputs_apart as apart
-
     out = config.run_folder
     try:
         table = datasets.resolve(config.dataset, config.data_root)[1]
@@ -170,12 +181,6 @@ def ensure_rendered(entry, table_path: str, root: str, images: int, log: RunLog)
 
 def initial_model(config: TrainConfig, key, log: RunLog):
     """Random (params, state) for config.arch, with the parts of the config.init weights file put in (checked)."""
-    import jax
-    import jax.numpy as jnp
-
-    from pcjax import model
-    from pcjax.pretrain.weights import load_init  # a pcjax weights file, or a torch checkpoint (MoCo) through convert/
-
     loaded_params, loaded_state = load_init(config.init) if config.init else ({}, {})
     if "encoder" in loaded_params:
         arch = model.encoder_arch(loaded_params["encoder"])
@@ -197,9 +202,10 @@ def initial_model(config: TrainConfig, key, log: RunLog):
     return params, state
 
 
-@dataclass
-class Run:
-    """Everything a training run holds between steps. Fixed at setup, except the fields after `replicated`."""
+@dataclass(frozen=True)
+class Setup:
+    """What a run fixes at setup and never changes: options, data, schedule, devices, the compiled step, and the
+    run's reporting handles (log, progress bar, stop signals)."""
 
     config: TrainConfig
     log: RunLog
@@ -218,18 +224,12 @@ class Run:
     process_count: int
     p_step: object
     rng_data: list
-    replicated: tuple
     paper: dict  # the paper's figures beside the final report ({} when the dataset has none)
     left_out: dict  # {"train" | "validation": {reason: rows}} left out at setup by skip_bad
-    step: int = 0
-    last_saved: str | None = None
-    rate: float = math.nan
-    start_time: float = field(default_factory=time.perf_counter)
-    progress: Progress | None = None
-    stop: StopSignals = field(default_factory=StopSignals)
-    replaced: int = 0  # training samples whose image failed to decode, replaced (skip_bad)
-    bad_paths: set = field(default_factory=set)  # those images
-    data: dict = field(default_factory=dict)  # data_fingerprint of the rows, recorded in every checkpoint
+    data: dict  # data_fingerprint of the rows, recorded in every checkpoint
+    stop: StopSignals
+    progress: Progress
+    start_time: float
 
     @property
     def out(self) -> str:
@@ -239,18 +239,26 @@ class Run:
     def is_main(self) -> bool:
         return self.process_index == 0
 
+
+@dataclass(frozen=True)
+class State:
+    """What a step or an epoch changes: each takes a State and returns a new one."""
+
+    step: int
+    replicated: tuple  # (params, state, opt_state), one copy per local device
+    last_saved: str | None = None  # the newest checkpoint folder
+    rate: float = math.nan  # training images/s
+    replaced: int = 0  # training samples whose image failed to decode, replaced (skip_bad)
+    bad_paths: frozenset = frozenset()  # those images
+
     def host_model(self):
         """(params, state) of the first local device, as numpy."""
-        from pcjax import train_step as ts
-
         return ts.unreplicate(self.replicated[:2])
 
 
 def _read_rows(config: TrainConfig, log: RunLog):
     """The dataset's rows: (entry, table path, image root, training rows, validation groups, all validation rows,
     class order, {part: {reason: rows left out}}). Images and boxes are checked (see `_usable`)."""
-    from pcjax.data import table as tables
-
     entry, table_path, root = datasets.resolve(config.dataset, config.data_root)
     if entry.render is not None:
         ensure_rendered(entry, table_path, root, config.synthetic_images, log)
@@ -293,8 +301,6 @@ def _usable(rows, what: str, config: TrainConfig, root: str, table_path: str, lo
     """(rows, {reason: rows left out}): rows whose image reads and whose box lies inside it (tables.check_images).
     A bad row is a ValueError naming it (and counting the others) unless config.skip_bad: then it is left out and
     counted in the log."""
-    from pcjax.data import table as tables
-
     check = tables.check_images(rows, root, table_path)
     if not check.problems:
         return rows, check.counts
@@ -307,17 +313,12 @@ def _usable(rows, what: str, config: TrainConfig, root: str, table_path: str, lo
     return tables.rows_take(rows, check.usable), check.counts
 
 
-def setup(config: TrainConfig, log: RunLog, resume: bool = False, resume_anyway: bool = False) -> Run:
+def setup(
+    config: TrainConfig, log: RunLog, stop: StopSignals, resume: bool = False, resume_anyway: bool = False
+) -> tuple:
     """Read the data, build the model and the compiled step, or (resume) continue the newest checkpoint of the
     run folder: its options (`check_resumable`) and data (`check_same_data`; resume_anyway: a difference is
-    logged, not refused) must be the run's. Returns the Run at its starting step."""
-    import jax
-
-    from pcjax import checkpoint
-    from pcjax import train_step as ts
-    from pcjax.data import loader
-    from pcjax.data import table as tables
-
+    logged, not refused) must be the run's. Returns (Setup, State at the starting step)."""
     process_index, process_count = jax.process_index(), jax.process_count()
     devices = jax.local_devices()
     if config.bs % process_count or (config.bs // process_count) % len(devices):
@@ -368,7 +369,11 @@ def setup(config: TrainConfig, log: RunLog, resume: bool = False, resume_anyway:
         f"PoseNCE κ={config.pose_nce} τ={config.tau} {config.step_config().weighting}, {config.precision}"
     )
     log.record({"kind": "config", "step": step, **config.as_dict()})
-    return Run(
+    progress = Progress(
+        total_steps * config.bs, label="training", every_s=config.log_every, skip_first=True,
+        enabled=process_index == 0,
+    )  # fmt: skip
+    fixed = Setup(
         config=config,
         log=log,
         dataset=entry,
@@ -386,19 +391,18 @@ def setup(config: TrainConfig, log: RunLog, resume: bool = False, resume_anyway:
         process_count=process_count,
         p_step=p_step,
         rng_data=jax.random.key_data(key).tolist(),
-        replicated=ts.replicate((params, state, opt_state), devices),
         paper=paper,
         left_out=left_out,
-        step=step,
-        last_saved=last_saved,
         data=data,
+        stop=stop,
+        progress=progress,
+        start_time=time.perf_counter(),
     )
+    return fixed, State(step=step, replicated=ts.replicate((params, state, opt_state), devices), last_saved=last_saved)
 
 
 def check_resumable(meta: dict, config: TrainConfig, per_epoch: int, path: str) -> None:
     """ValueError naming every trajectory option that differs from the checkpoint's run."""
-    from pcjax.config import flag_of
-
     saved = meta.get("config", {}) if isinstance(meta.get("config"), dict) else {}
     flags = {f.name: flag_of(f) for f in fields(TrainConfig)}
     differ = []
@@ -416,12 +420,6 @@ def data_fingerprint(train_rows, val_rows, root: str) -> dict:
     """What a run trains and validates on, JSON-ready, for `check_same_data`: the row counts, a digest of each table
     column over the training then the validation rows (rows and labels), a digest of the images (path and size of
     each image the rows use, in order) and the data root (shown, not compared: the same data may move)."""
-    import hashlib
-
-    import numpy as np
-
-    from pcjax.data import table as tables
-
     rows = tables.concat([train_rows, val_rows])
 
     def digest(values) -> str:
@@ -481,31 +479,28 @@ def _comparable(name: str, value):
 # -------------------------------------------------------------------------------------------------- steps
 
 
-def _save(run: Run, current_step: int) -> None:
-    from pcjax import checkpoint
-    from pcjax import train_step as ts
-
-    if not run.is_main or (run.last_saved and run.last_saved.endswith(f"step-{current_step:09d}")):
-        return
-    host_params, host_state, host_opt = ts.unreplicate(run.replicated)
+def save(run: Setup, state: State) -> State:
+    """Checkpoint the state (process 0; once per step) and return it with `last_saved` set."""
+    if not run.is_main or (state.last_saved and state.last_saved.endswith(f"step-{state.step:09d}")):
+        return state
+    host_params, host_state, host_opt = ts.unreplicate(state.replicated)
     meta = {
-        "step": current_step,
-        "epoch": current_step // run.per_epoch,
-        "step_in_epoch": current_step % run.per_epoch,
+        "step": state.step,
+        "epoch": state.step // run.per_epoch,
+        "step_in_epoch": state.step % run.per_epoch,
         "steps_per_epoch": run.per_epoch,
         "rng": run.rng_data,
         "config": run.config.as_dict(),
         "data": run.data,
     }
-    run.last_saved = checkpoint.save(run.out, params=host_params, state=host_state, opt_state=host_opt, meta=meta)
+    path = checkpoint.save(run.out, params=host_params, state=host_state, opt_state=host_opt, meta=meta)
+    return dataclasses.replace(state, last_saved=path)
 
 
 @functools.cache
 def _finite_check():
     """Pmapped (params, state) -> per-device bool: every float finite (the update of a finite gradient can still
     overflow, e.g. with a huge learning rate)."""
-    import jax
-    import jax.numpy as jnp
 
     def finite(tree):
         return jnp.stack(
@@ -515,69 +510,77 @@ def _finite_check():
     return jax.pmap(finite)
 
 
-def _finish_step(run: Run, done_step: int, metrics, model_finite, sums: dict) -> None:
-    """Check, report and log the metrics of step `done_step` (1-based); add them to the epoch's sums.
-    model_finite: the step's `_finite_check` of the updated params and state."""
-    from pcjax import train_step as ts
+EPOCH_SUMS = ("loss", "loss_angle", "loss_nce", "acc30")  # step metrics averaged into the epoch record
 
-    metrics = {k: float(v) for k, v in ts.unreplicate(metrics).items()}
-    epoch_of, in_epoch = (done_step - 1) // run.per_epoch, (done_step - 1) % run.per_epoch + 1
-    where = f"at step {done_step} (epoch {epoch_of + 1}, batch {in_epoch} of {run.per_epoch}); the step was discarded"
-    last_good = f"Last good checkpoint: {run.last_saved or 'none'}"
+
+@dataclass(frozen=True)
+class Dispatched:
+    """A step sent to the devices whose outputs are not read yet: its number (1-based), metrics and the
+    `_finite_check` of the updated params and state."""
+
+    step: int
+    metrics: dict
+    model_finite: object
+
+
+def collect(run: Setup, state: State, sums: dict, done: Dispatched | None) -> tuple:
+    """Wait for a dispatched step (None: nothing to do); check, report and log its metrics. Returns (state with
+    the new images/s, `sums` with the step's EPOCH_SUMS metrics and one more "count")."""
+    if done is None:
+        return state, sums
+    metrics = {k: float(v) for k, v in ts.unreplicate(done.metrics).items()}
+    epoch_of, in_epoch = (done.step - 1) // run.per_epoch, (done.step - 1) % run.per_epoch + 1
+    where = f"at step {done.step} (epoch {epoch_of + 1}, batch {in_epoch} of {run.per_epoch}); the step was discarded"
+    last_good = f"Last good checkpoint: {state.last_saved or 'none'}"
     if metrics["finite"] != 1.0:
         raise NonFiniteLoss(
             f"non-finite loss ({metrics['loss']}) or gradient (norm {metrics['grad_norm']}) {where}. {last_good}"
         )
-    if not bool(ts.unreplicate(model_finite)):
+    if not bool(ts.unreplicate(done.model_finite)):
         raise NonFiniteLoss(
             f"non-finite parameters after the update {where} (is the learning rate too large?). {last_good}"
         )
     note = f"epoch {epoch_of + 1}/{run.config.epochs} | loss {metrics['loss']:.3f} acc30 {metrics['acc30']:.3f}"
-    run.rate = run.progress.update(done_step * run.config.bs, note=note)
-    lr_now = run.config.lr * (0.1 if done_step - 1 >= run.decay_step else 1.0)
+    rate = run.progress.update(done.step * run.config.bs, note=note)
+    lr_now = run.config.lr * (0.1 if done.step - 1 >= run.decay_step else 1.0)
     elapsed = round(time.perf_counter() - run.start_time, 3)
-    record = {"kind": "step", "step": done_step, "epoch": epoch_of + 1, "lr": lr_now, "time_s": elapsed}
+    record = {"kind": "step", "step": done.step, "epoch": epoch_of + 1, "lr": lr_now, "time_s": elapsed}
     run.log.record(record | {k: round(v, 6) for k, v in metrics.items() if k != "finite"})
-    for name in ("loss", "loss_angle", "loss_nce", "acc30"):
-        sums[name] = sums.get(name, 0.0) + metrics[name]
-    sums["count"] = sums.get("count", 0) + 1
+    sums = {k: sums[k] + metrics[k] for k in EPOCH_SUMS} | {"count": sums["count"] + 1}
+    return dataclasses.replace(state, rate=rate), sums
 
 
-def _stop_requested(run: Run) -> bool:
+def stop_requested(run: Setup, step: int) -> bool:
     """Whether a signal asked the run to stop. With several processes: whether any process got one, asked every
-    MULTI_PROCESS_STOP_EVERY steps and at epoch ends (all processes ask at the same steps and stop together)."""
+    MULTI_PROCESS_STOP_EVERY steps and at epoch ends (all processes ask at the same steps and stop together; the
+    first process's signal number is then set on every process's run.stop)."""
     if run.process_count == 1:
         return run.stop.signum is not None
-    if run.step % MULTI_PROCESS_STOP_EVERY and run.step % run.per_epoch:
+    if step % MULTI_PROCESS_STOP_EVERY and step % run.per_epoch:
         return False
-    import numpy as np
-    from jax.experimental import multihost_utils
-
     signums = multihost_utils.process_allgather(np.int32(run.stop.signum or 0))
     run.stop.signum = run.stop.signum or int(np.max(signums)) or None
     return run.stop.signum is not None
 
 
-def _settle(run: Run, pending) -> None:
+def _settle(state: State, pending) -> None:
     """Wait for the steps already dispatched (the replicated state and the pending step's outputs), so that no
     device computation still runs while an error unwinds and Python shuts down (a crash at exit otherwise)."""
-    import jax
-
     with contextlib.suppress(Exception):  # a failed device computation must not hide the error being raised
-        jax.block_until_ready((run.replicated, pending))
+        jax.block_until_ready((state.replicated, pending))
 
 
-def train_epoch(run: Run) -> dict:
-    """Steps from run.step to the end of its epoch (or to total_steps). Returns the sums of the step metrics.
+def train_epoch(run: Setup, state: State) -> tuple:
+    """Steps from state.step to the end of its epoch (or to total_steps). Returns (state, {metric: sum over the
+    epoch's steps, "count": steps}).
 
-    A signal (run.stop) stops the loop after the current step: that step is checked, checkpointed and logged, then
-    Interrupted is raised. Any error first waits for the dispatched steps (`_settle`).
+    A step's metrics are read one step late, so the host prepares batch n+1 while the devices run step n; they are
+    read at once where a checkpoint, the epoch's end or a stop comes next. A signal (run.stop) stops the loop
+    after the current step: it is checked, checkpointed and logged, then Interrupted is raised. Any error first
+    waits for the dispatched steps (`_settle`).
     """
-    from pcjax import train_step as ts
-    from pcjax.data import loader
-
-    config, epoch = run.config, run.step // run.per_epoch
-    sums = {}
+    config, epoch = run.config, state.step // run.per_epoch
+    sums = dict.fromkeys(EPOCH_SUMS, 0.0) | {"count": 0}
     batches = loader.train_batches(
         run.train_rows,
         run.root,
@@ -587,94 +590,91 @@ def train_epoch(run: Run) -> dict:
         image_size=config.image_size,
         flip=config.flip,
         rot_deg=config.rot,
-        start_step=run.step - epoch * run.per_epoch,
+        start_step=state.step - epoch * run.per_epoch,
         workers=config.workers,
         process_index=run.process_index,
         process_count=run.process_count,
         skip_bad=config.skip_bad,
     )
-    # Metrics are read one step late, so the host prepares batch n+1 while the devices run step n.
-    # The step whose metrics are checked last is always the one a checkpoint or validation will see.
     pending = None
     try:
         with batches, run.stop.deferring():
             for batch in batches:
                 device_batch = ts.device_batch(batch, len(run.devices), flip=config.flip, rotate=bool(config.rot))
-                *new_replicated, metrics = run.p_step(*run.replicated, device_batch)
-                run.replicated = tuple(new_replicated)
-                if pending is not None:
-                    _finish_step(run, *pending, sums)
-                run.step += 1
-                pending = (run.step, metrics, _finite_check()(run.replicated[:2]))
-                saving = config.save_every and run.step % config.save_every == 0
-                if saving or run.step >= run.total_steps or run.step % run.per_epoch == 0:
-                    _finish_step(run, *pending, sums)
+                *replicated, metrics = run.p_step(*state.replicated, device_batch)
+                state = dataclasses.replace(state, step=state.step + 1, replicated=tuple(replicated))
+                dispatched = Dispatched(state.step, metrics, _finite_check()(state.replicated[:2]))
+                state, sums = collect(run, state, sums, pending)  # the previous step's, one step late
+                pending = dispatched
+                saving = bool(config.save_every) and state.step % config.save_every == 0
+                if saving or state.step >= run.total_steps or state.step % run.per_epoch == 0:
+                    state, sums = collect(run, state, sums, pending)
                     pending = None
-                    if saving:
-                        _save(run, run.step)
-                if _stop_requested(run):  # after the waits above, so that a signal during them counts here
-                    if pending is not None:
-                        _finish_step(run, *pending, sums)
-                        pending = None
-                    _save(run, run.step)
-                    raise Interrupted(run.stop.signum, f"stopped after step {run.step} of {run.total_steps}")
-                if run.step >= run.total_steps:
+                if saving:
+                    state = save(run, state)
+                if stop_requested(run, state.step):  # after the waits above, so that a signal during them counts
+                    state, sums = collect(run, state, sums, pending)
+                    pending = None
+                    state = save(run, state)
+                    raise Interrupted(run.stop.signum, f"stopped after step {state.step} of {run.total_steps}")
+                if state.step >= run.total_steps:
                     break
     except BaseException:
-        _settle(run, pending)
+        _settle(state, pending)
         raise
     finally:
-        _count_replaced(run, batches.stats)
-    return sums
+        state = with_replaced(run, state, batches.stats)
+    return state, sums
 
 
-def _count_replaced(run: Run, stats: dict) -> None:
-    """Add an epoch's loader stats (skip_bad: samples replaced, their images) to the run's; log the new ones."""
-    new_paths = set(stats["bad_paths"]) - run.bad_paths
-    run.replaced += stats["skipped"]
-    run.bad_paths |= new_paths
+def with_replaced(run: Setup, state: State, stats: dict) -> State:
+    """The state with an epoch's loader stats (skip_bad: samples replaced, their images) added; the new images
+    logged."""
+    new_paths = set(stats["bad_paths"]) - state.bad_paths
     if new_paths:
         shown = ", ".join(sorted(new_paths)[:3]) + (", …" if len(new_paths) > 3 else "")
         run.log.info(f"--skip-bad: {len(new_paths)} training images failed to decode, their samples replaced: {shown}")
+    return dataclasses.replace(
+        state, replaced=state.replaced + stats["skipped"], bad_paths=state.bad_paths | frozenset(new_paths)
+    )
 
 
-def end_of_epoch(run: Run, sums: dict) -> None:
+def end_of_epoch(run: Setup, state: State, sums: dict) -> State:
     """After a whole epoch: checkpoint, then validate (process 0) and log the epoch record. The checkpoint comes
     first, so that a failed validation loses no training."""
-    count = sums.pop("count", 0)
-    if run.step % run.per_epoch or not count:
-        return
+    count = sums["count"]
+    if state.step % run.per_epoch or not count:
+        return state
     with run.stop.deferring():
-        _save(run, run.step)
-    epoch = run.step // run.per_epoch
-    entry = {"kind": "epoch", "step": run.step, "epoch": epoch, "images_per_s": run.rate}
-    entry.update({f"train_{k}": v / count for k, v in sums.items()})
+        state = save(run, state)
+    epoch = state.step // run.per_epoch
+    entry = {"kind": "epoch", "step": state.step, "epoch": epoch, "images_per_s": state.rate}
+    entry.update({f"train_{k}": sums[k] / count for k in EPOCH_SUMS})
     if run.config.skip_bad:
-        entry["replaced_samples"] = run.replaced
+        entry["replaced_samples"] = state.replaced
     if run.is_main and run.config.eval:
-        params, state = run.host_model()
+        params, model_state = state.host_model()
         summary = evaluation.evaluate(
             params,
-            state,
+            model_state,
             run.val_rows,
             run.root,
             order=run.class_order,
             batch_size=run.config.eval_bs,
             image_size=run.config.image_size,
         )[0]
+        groups = group_means(summary, run.val_groups)
         entry.update({"val_acc30": summary["mean"]["acc30"], "val_mederr": summary["mean"]["mederr"]})
         entry.update({"val_acc30_global": summary["global"]["acc30"]})
-        entry.update(group_means(summary, run.val_groups))
+        entry.update(groups)
         run.log.info(
             f"epoch {epoch}: train loss {entry['train_loss']:.3f} acc30 {entry['train_acc30']:.3f} | "
             f"val acc30 {entry['val_acc30']:.3f} mederr {entry['val_mederr']:.1f}° (class means"
-            + "".join(
-                f", {k.removeprefix('val_acc30_')} {v:.3f}" for k, v in group_means(summary, run.val_groups).items()
-            )
-            + ") | "
-            f"{format_duration(time.perf_counter() - run.start_time)} elapsed"
+            + "".join(f", {k.removeprefix('val_acc30_')} {v:.3f}" for k, v in groups.items())
+            + f") | {format_duration(time.perf_counter() - run.start_time)} elapsed"
         )
     run.log.record(entry)
+    return state
 
 
 def group_means(summary: dict, groups: dict) -> dict:
@@ -694,23 +694,21 @@ def group_means(summary: dict, groups: dict) -> dict:
 # ------------------------------------------------------------------------------------------------- the end
 
 
-def finish(run: Run) -> None:
+def finish(run: Setup, state: State) -> None:
     """Last checkpoint, weights file, curves and (process 0, unless --no-eval) the final report."""
-    from pcjax import model
-
     with run.stop.deferring():
-        _save(run, run.step)
-    run.log.info(f"training done: {run.step} steps in {format_duration(time.perf_counter() - run.start_time)}")
+        state = save(run, state)
+    run.log.info(f"training done: {state.step} steps in {format_duration(time.perf_counter() - run.start_time)}")
     if not run.is_main:
         return
-    params, state = run.host_model()
+    params, model_state = state.host_model()
     weights = os.path.join(run.out, "weights.safetensors")
-    meta = {"image_size": str(run.config.image_size), "step": str(run.step), "dataset": run.config.dataset}
-    model.save(weights, params, state, metadata=meta)
+    meta = {"image_size": str(run.config.image_size), "step": str(state.step), "dataset": run.config.dataset}
+    model.save(weights, params, model_state, metadata=meta)
     run.log.info(f"wrote {weights}")
     report.plot_curves(run.log.metrics_path, os.path.join(run.out, "curves.png"))
     if run.config.eval:
-        final_report(run, params, state)
+        final_report(run, state, params, model_state)
 
 
 def group_summary(evaluated: dict, chance_acc30: float, chance_mederr: float) -> str:
@@ -730,12 +728,9 @@ def group_summary(evaluated: dict, chance_acc30: float, chance_mederr: float) ->
     return "\n".join(lines)
 
 
-def final_report(run: Run, params, state) -> None:
+def final_report(run: Setup, state: State, params, model_state) -> None:
     """Per-class Acc30 / MedErr on each validation group (procedural: base and novel classes), chance and a
     prior-only baseline, the paper's figures where they exist; eval.json and eval.png in the run folder."""
-    from pcjax import metrics
-    from pcjax.data import table as tables
-
     log, config = run.log, run.config
     chance = evaluation.uniform_chance_acc(30.0)
     chance_median = evaluation.uniform_chance_median_deg()
@@ -743,7 +738,7 @@ def final_report(run: Run, params, state) -> None:
     summaries = {}
     evaluated = evaluation.evaluate_groups(
         params,
-        state,
+        model_state,
         run.val_groups,
         run.root,
         order=run.class_order,
@@ -755,7 +750,7 @@ def final_report(run: Run, params, state) -> None:
         summary, prior, rows = group["summary"], group["mean_pose_baseline"], group["rows"]
         summaries[name] = summary
         result["groups"][name] = {"summary": summary, "mean_pose_baseline": prior}
-        log.info(f"\n{name} classes ({tables.num_rows(rows)} objects):\n{metrics.format_table(summary)}")
+        log.info(f"\n{name} classes ({tables.num_rows(rows)} objects):\n{format_table(summary)}")
         log.info(
             f"  prior-only baseline (always the training set's mean pose): acc30 {prior['mean']['acc30']:.3f}, "
             f"mederr {prior['mean']['mederr']:.1f}° (class means)"
@@ -766,9 +761,9 @@ def final_report(run: Run, params, state) -> None:
     )
     log.info("\n" + group_summary(evaluated, chance, chance_median))
     if config.skip_bad:
-        result["left_out"] = {**run.left_out, "train_samples_replaced": run.replaced}
-        result["bad_images"] = sorted(run.bad_paths)
-        log.info(f"--skip-bad: rows left out {run.left_out}, training samples replaced {run.replaced}")
+        result["left_out"] = {**run.left_out, "train_samples_replaced": state.replaced}
+        result["bad_images"] = sorted(state.bad_paths)
+        log.info(f"--skip-bad: rows left out {run.left_out}, training samples replaced {state.replaced}")
     reference = evaluation.paper_rows(run.paper, run.dataset.paper_key)
     if reference and len(summaries) == 1:
         log.info(
@@ -785,13 +780,8 @@ def train(config: TrainConfig, log: RunLog, resume: bool = False, resume_anyway:
     OSError."""
     stop = StopSignals()
     with stop.installed():
-        run = setup(config, log, resume, resume_anyway)
-        run.stop = stop
-        total_images = run.total_steps * config.bs
-        run.progress = Progress(
-            total_images, label="training", every_s=config.log_every, skip_first=True, enabled=run.is_main
-        )
-        while run.step < run.total_steps:
-            end_of_epoch(run, train_epoch(run))
-        finish(run)
+        run, state = setup(config, log, stop, resume, resume_anyway)
+        while state.step < run.total_steps:
+            state = end_of_epoch(run, *train_epoch(run, state))
+        finish(run, state)
     return 0

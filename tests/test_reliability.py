@@ -265,7 +265,8 @@ METRICS = ("loss", "loss_angle", "loss_nce", "acc30", "grad_norm", "finite")
 
 
 def fake_run(tmp_path, *, per_epoch=4, total_steps=8, step=None, **config):
-    """A Run over a tiny model (one weight per part) whose step adds 1 to the weight; p_step replaced by `step`."""
+    """(Setup, State) over a tiny model (one weight per part) whose step adds 1 to the weight; p_step replaced by
+    `step`."""
     import jax.numpy as jnp
 
     from pcjax import train_step as ts
@@ -281,14 +282,14 @@ def fake_run(tmp_path, *, per_epoch=4, total_steps=8, step=None, **config):
 
     config = TrainConfig(dataset="t.csv", out=str(tmp_path / "run"), **({"bs": 4, "workers": 0} | config))
     log = runlog.RunLog(config.run_folder, enabled=True)
-    run = training.Run(
+    run = training.Setup(
         config=config, log=log, dataset=None, table_path="t.csv", root=str(tmp_path), train_rows={}, val_groups={},
         val_rows={}, class_order=(), per_epoch=per_epoch, total_steps=total_steps, decay_step=100, devices=devices,
-        process_index=0, process_count=1, p_step=step or add_one, rng_data=[0, 0],
-        replicated=ts.replicate((params, state, optimizer.init(params)), devices), paper={}, left_out={},
+        process_index=0, process_count=1, p_step=step or add_one, rng_data=[0, 0], paper={}, left_out={}, data={},
+        stop=training.StopSignals(), progress=runlog.Progress(total_steps * config.bs, label="training", enabled=False),
+        start_time=0.0,
     )  # fmt: skip
-    run.progress = runlog.Progress(total_steps * config.bs, label="training", enabled=False)
-    return run
+    return run, training.State(step=0, replicated=ts.replicate((params, state, optimizer.init(params)), devices))
 
 
 def fake_batches(monkeypatch, batches):
@@ -319,12 +320,18 @@ def test_an_error_during_training_waits_for_the_dispatched_step(tmp_path, monkey
         yield {}
         raise loader.BadImageError("images/broken.jpg", "cannot decode image")
 
-    run = fake_run(tmp_path, step=slow_step)
-    slow_step(*run.replicated, {})  # compiled
+    outputs = []
+
+    def recorded_step(*args):
+        outputs.append(slow_step(*args))
+        return outputs[-1]
+
+    run, state = fake_run(tmp_path, step=recorded_step)
+    slow_step(*state.replicated, {})  # compiled
     fake_batches(monkeypatch, one_batch_then_a_bad_image())
     with pytest.raises(loader.BadImageError):
-        training.train_epoch(run)
-    assert all(leaf.is_ready() for leaf in jax.tree.leaves(run.replicated))
+        training.train_epoch(run, state)
+    assert len(outputs) == 1 and all(leaf.is_ready() for leaf in jax.tree.leaves(outputs))
 
 
 def test_sigterm_finishes_the_step_checkpoints_it_and_stops_with_143(tmp_path, monkeypatch):
@@ -334,14 +341,14 @@ def test_sigterm_finishes_the_step_checkpoints_it_and_stops_with_143(tmp_path, m
         yield {}
         yield {}
 
-    run = fake_run(tmp_path)
+    run, state = fake_run(tmp_path)
     fake_batches(monkeypatch, batches())
     before = signal.getsignal(signal.SIGTERM)  # whatever the test runner inherited (a background job ignores some)
     with run.stop.installed(), pytest.raises(training.Interrupted) as info:
-        training.train_epoch(run)
-    assert info.value.exit_code == 143 and run.step == 2
+        training.train_epoch(run, state)
+    assert info.value.exit_code == 143
     assert str(info.value) == "SIGTERM: stopped after step 2 of 8"
-    params, _, _, meta = checkpoint.load(run.last_saved)
+    params, _, _, meta = checkpoint.load(checkpoint.latest(run.out))
     assert meta["step"] == 2 and params["head"]["w"].tolist() == [2.0, 2.0]
     run.log.close()
     assert [r["step"] for r in runlog.read_jsonl(run.log.metrics_path)] == [1, 2]
@@ -366,10 +373,10 @@ def test_non_finite_parameters_after_an_update_are_a_failed_step(tmp_path, monke
         metrics = {name: jnp.ones((2,)) for name in METRICS}
         return jax.tree.map(lambda x: x + jnp.inf, params), state, opt_state, metrics
 
-    run = fake_run(tmp_path, step=overflow, save_every=1)
+    run, state = fake_run(tmp_path, step=overflow, save_every=1)
     fake_batches(monkeypatch, [{}, {}])
     with pytest.raises(training.NonFiniteLoss, match=r"non-finite parameters after the update at step 1 \(epoch 1"):
-        training.train_epoch(run)
+        training.train_epoch(run, state)
     assert checkpoint.latest(run.out) is None
 
 
@@ -379,11 +386,11 @@ def test_the_epoch_checkpoint_is_written_before_validation(tmp_path, monkeypatch
     def bad_validation_image(*args, **kwargs):
         raise loader.BadImageError("images/val.jpg", "cannot decode image")
 
-    run = fake_run(tmp_path, per_epoch=2)
+    run, state = fake_run(tmp_path, per_epoch=2)
     fake_batches(monkeypatch, [{}, {}])
     monkeypatch.setattr(training.evaluation, "evaluate", bad_validation_image)
     with pytest.raises(loader.BadImageError):
-        training.end_of_epoch(run, training.train_epoch(run))
+        training.end_of_epoch(run, *training.train_epoch(run, state))
     assert checkpoint.read_meta(checkpoint.latest(run.out))["step"] == 2
 
 
@@ -414,8 +421,8 @@ def saved_run(dataset, tmp_path_factory):
     shutil.copytree(dataset, root)
     config, _ = train["parse_args"]([*RESUMED, "--data-root", str(root), "--out", str(out)])
     log = runlog.RunLog(str(out), enabled=False)
-    run = training.setup(config, log)
-    training._save(run, 3)
+    run, state = training.setup(config, log, training.StopSignals())
+    training.save(run, dataclasses.replace(state, step=3))
     log.close()
     return root, out
 
