@@ -1,4 +1,8 @@
-"""What every command line shares: one-line errors and option types checked by pcjax.limits.
+"""What every command line shares: one-line errors, option types checked by pcjax.limits, and options declared once.
+
+An option declared as a dataclass field (`option`: help, check, choices) is checked by `check_fields` when the
+dataclass is built, and `add_field_options` generates its command-line option: train.py (pcjax.config.TrainConfig),
+evaluate.py (pcjax.protocols.EvaluateOptions) and python -m pcjax.pretrain (its PretrainConfig).
 
 Every command (train.py, evaluate.py, python -m convert, pcjax.data.build, pcjax.data.synthetic, the ablation,
 the benchmarks) exits with one line on stderr when something is wrong, never a usage dump or a traceback
@@ -8,6 +12,7 @@ the benchmarks) exits with one line on stderr when something is wrong, never a u
 import argparse
 import dataclasses
 import os
+import typing
 
 from pcjax import limits
 
@@ -79,11 +84,23 @@ def check_outputs_apart(outputs, inputs) -> None:
 # ------------------------------------------------------------------------ options declared once, as dataclass fields
 
 
-def option(default=dataclasses.MISSING, help: str = "", *, check=None, choices=None, flag=None, nargs=None, **extra):
+def option(
+    default=dataclasses.MISSING,
+    help: str = "",
+    *,
+    check=None,
+    choices=None,
+    flag=None,
+    nargs=None,
+    metavar=None,
+    **extra,
+):
     """A dataclass field that is also a command-line option (`add_field_options`): its help, its check (value ->
-    True or a message), its choices, a custom flag name and nargs ("+": a list, each element checked); `extra`
-    metadata rides along (TrainConfig's `trajectory`). No default: a required option; a list default is copied."""
-    meta = {"help": help, "check": check, "choices": choices, "flag": flag, "nargs": nargs, **extra}
+    True or a message), its choices, a custom flag name, nargs ("+": a list, each element checked) and metavar;
+    `extra` metadata rides along (TrainConfig's `trajectory`). No default: a required option; a list default is
+    copied per instance."""
+    meta = {"help": help, "check": check, "choices": choices, "flag": flag, "nargs": nargs, "metavar": metavar}
+    meta.update(extra)
     if isinstance(default, list):
         return dataclasses.field(default_factory=default.copy, metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
@@ -125,3 +142,38 @@ def _check_value(f: dataclasses.Field, value) -> None:
     verdict = check(value) if check is not None else True
     if verdict is not True:
         raise ValueError(f"{flag_of(f)} {verdict}, got {value!r}")
+
+
+def add_field_options(parser: argparse.ArgumentParser, cls, *, show_defaults: bool) -> None:
+    """One option per `option` field of the dataclass `cls`: --x/--no-x for a bool, nargs as declared, the value type
+    from the annotation (`int | None` -> int, `list[float]` -> float), required when the field has no default. The
+    argparse defaults stay None, so that `given_fields` tells what was given; show_defaults appends "(default D)"
+    (the field's default, unless None, empty or a bool) to the help."""
+    for f in dataclasses.fields(cls):
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        shown = show_defaults and f.type is not bool and default not in (None, [], dataclasses.MISSING)
+        options = {"help": f.metadata["help"] + (f" (default {default})" if shown else ""), "default": None}
+        options["dest"] = f.name
+        if f.metadata["choices"]:
+            options["choices"] = f.metadata["choices"]
+        if default is dataclasses.MISSING:
+            options["required"] = True
+        if f.type is bool:
+            options["action"] = argparse.BooleanOptionalAction
+        else:
+            options["type"] = _value_type(f.type)
+            options.update({key: f.metadata[key] for key in ("nargs", "metavar") if f.metadata.get(key)})
+        parser.add_argument(flag_of(f), **options)
+
+
+def given_fields(args: argparse.Namespace, cls) -> dict:
+    """{field name: value} of the fields of `cls` given on the command line (parsed by `add_field_options`)."""
+    return {f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if getattr(args, f.name) is not None}
+
+
+def _value_type(annotation):
+    """int, float or str: the value type of a field annotation, `int | None` -> int, `list[float] | None` -> float."""
+    for inner in typing.get_args(annotation):
+        if inner is not type(None):
+            return _value_type(inner)
+    return annotation if annotation in (int, float) else str

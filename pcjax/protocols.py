@@ -6,33 +6,61 @@ users can call them the same way. Messages go through `say` (default: print); er
 
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+
+from pcjax.cli import at_least, check_fields, option
+from pcjax.limits import MIN_IMAGE_SIZE
+
+SPLITS = ("val", "all")
+
+
+def _degrees(value) -> bool | str:
+    """Field check of an angle threshold or bin: in (0, 180] degrees."""
+    return 0 < value <= 180 or "must be in (0, 180] degrees"
 
 
 @dataclass(frozen=True)
 class EvaluateOptions:
-    """What to evaluate and how (the command line's options; docs/evaluation.md)."""
+    """What to evaluate and how: one field per option of evaluate.py, whose command line is generated from them
+    (pcjax.cli.add_field_options); docs/evaluation.md. Checked when built: ValueError naming the option."""
 
-    weights: str
-    dataset: str | None = None
-    data_root: str | None = None
-    split: str = "val"
-    classes: list | None = None
-    images: list | None = None
-    boxes: str | None = None
-    min_score: float = 0.0
-    flip_aggregation: bool = False
-    thresholds: list = field(default_factory=list)
-    tsne: bool = False
-    tsne_bin: float = 15.0
-    skip_bad: bool = False
-    drop_outside_boxes: bool = False
-    image_size: int | None = None
-    bs: int = 64
-    workers: int = 2
-    no_fold: bool = False
-    out: str | None = None
-    paper_tables: str | None = None
+    weights: str = option(help="weights file, checkpoint folder or run folder")
+    dataset: str | None = option(
+        None, "a registered dataset name (a wrong one is refused with the list) or TABLE.csv", metavar="DATASET"
+    )
+    data_root: str | None = option(None, "dataset folder (image paths in the table are relative to it)")
+    split: str = option("val", "rows to evaluate (val: the dataset's protocol)", choices=SPLITS)
+    classes: list[str] | None = option(None, "evaluate only these classes", nargs="+")
+    images: list[str] | None = option(None, "predict on these images instead of a dataset", nargs="+", metavar="IMAGE")
+    boxes: str | None = option(None, "COCO-style detections to crop with", metavar="DETECTIONS.json")
+    min_score: float = option(0.0, "ignore detections scored below this")
+    flip_aggregation: bool = option(
+        False, "also predict on the mirrored crop, keep the more confident azimuth (the reference's --AggFlip)"
+    )
+    thresholds: list[float] = option(
+        [], "also report Acc at these thresholds in degrees (Acc30 always)", check=_degrees, nargs="+", metavar="DEG"
+    )
+    tsne: bool = option(False, "t-SNE of encoder features (needs pcjax[tsne])")
+    tsne_bin: float = option(15.0, "azimuth bin of the t-SNE colours (deg)", check=_degrees)
+    skip_bad: bool = option(False, "leave out missing or undecodable images (counted)")
+    drop_outside_boxes: bool = option(False, "leave out objects whose box is not inside their image (counted)")
+    image_size: int | None = option(
+        None, "crop size (default: the training size, else 224)", check=at_least(MIN_IMAGE_SIZE)
+    )
+    bs: int = option(64, "batch size", check=at_least(1))
+    workers: int = option(2, "image loading threads", check=at_least(1))
+    fold: bool = option(True, "fold batch norm into the convolutions (--no-fold keeps them apart)")
+    out: str | None = option(
+        None, "output folder (default: eval-<dataset>-<split>[-flip][-<detections>]/ beside the weights; viewpoints/)"
+    )
+    paper_tables: str | None = option(None, "paper figures JSON (default: the copy shipped with pcjax)")
+
+    def __post_init__(self):
+        check_fields(self)
+        if (self.dataset is None) == (self.images is None):
+            raise ValueError("give either --dataset (evaluate on a dataset) or --images (predict on images)")
+        if self.images and self.tsne:
+            raise ValueError("--tsne needs --dataset (it colours objects by their ground-truth azimuth)")
 
 
 def default_out(weights: str, dataset: str, split: str, flip: bool = False, boxes: str | None = None) -> str:
@@ -196,7 +224,7 @@ def evaluate_dataset(args: EvaluateOptions, say=print) -> int:
             flip_aggregation=args.flip_aggregation,
             features=args.tsne,
             skip_bad=args.skip_bad,
-            fold_batch_norm=not args.no_fold,
+            fold_batch_norm=args.fold,
             progress=Progress(count, label="evaluating", every_s=5.0, skip_first=True),
         )
     except loader.BadImageError as error:
@@ -316,7 +344,7 @@ def predict_images(args: EvaluateOptions, say=print) -> int:
     inputs = [("--weights", args.weights), ("--boxes", args.boxes), *(("--images", path) for path in args.images)]
     check_outputs_apart(out, [*IMAGE_OUTPUTS, *pngs], inputs)
     params, state, info = evaluation.load_weights(args.weights, args.image_size)
-    if not args.no_fold:
+    if args.fold:
         params, state = fold.fold_model(params, state)
     image_size = info["image_size"]
     prepare_out(out)
