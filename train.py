@@ -29,8 +29,8 @@ import os
 import sys
 import time
 
+from pcjax import cli
 from pcjax import config as configs
-from pcjax.cli import OneLineParser
 
 
 def _env_int(name):
@@ -40,7 +40,7 @@ def _env_int(name):
 
 def build_parser() -> argparse.ArgumentParser:
     """Options: one per TrainConfig field (defaults left None: the recipe fills them), plus run control."""
-    parser = OneLineParser(
+    parser = cli.OneLineParser(
         prog="python train.py",
         description=__doc__.split("\n\n")[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -49,15 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     add = parser.add_argument
     add("--recipe", choices=sorted(configs.RECIPES), help="start from this preset (default: the paper's recipe)")
     add("--demo", action="store_true", help="the demo recipe (also what no arguments at all means)")
-    for f in dataclasses.fields(configs.TrainConfig):
-        options = {"help": f.metadata["help"], "default": None, "dest": f.name}
-        if f.metadata["choices"]:
-            options["choices"] = f.metadata["choices"]
-        if f.default is True or f.default is False:
-            options["action"] = argparse.BooleanOptionalAction
-        else:
-            options["type"] = _value_type(f)
-        add(configs.flag_of(f), **options)
+    cli.add_field_options(parser, configs.TrainConfig, show_defaults=False)
     add("--resume", action="store_true", help="continue from the newest checkpoint under --out")
     add(
         "--resume-anyway",
@@ -72,12 +64,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _value_type(f):
-    """int / float / str for a field, from its annotation (`int | None` -> int)."""
-    text = f.type.__name__ if isinstance(f.type, type) else str(f.type)
-    return {"int": int, "float": float}.get(text.split(" | ")[0], str)
-
-
 def parse_args(argv):
     """argv -> (TrainConfig, run-control namespace). No arguments at all: the demo."""
     parser = build_parser()
@@ -89,9 +75,8 @@ def parse_args(argv):
         parser.error("--resume and --overwrite are exclusive")
     recipe = "demo" if args.demo or not argv else args.recipe
     base = configs.RECIPES[recipe] if recipe else configs.PAPER
-    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(configs.TrainConfig)}
     try:
-        config = dataclasses.replace(base, **{k: v for k, v in given.items() if v is not None})
+        config = dataclasses.replace(base, **cli.given_fields(args, configs.TrainConfig))
     except ValueError as error:
         parser.error(str(error))
     if config.dataset is None:
