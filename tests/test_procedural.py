@@ -13,6 +13,7 @@ from pcjax import datasets, euler_to_matrix
 from pcjax.data import procedural, synthetic
 from pcjax.data import render as rendering
 from pcjax.data import table as tables
+from pcjax.data.synthetic.__main__ import main as synthetic_command
 from tests.support.examples import examples
 from tests.support.render_check import assert_renders_like_ray_casting, mirror_invariant
 
@@ -194,7 +195,7 @@ def test_command_line_builds_the_procedural_set(dataset, tmp_path, capsys):
     root, table = dataset
     out = tmp_path / "cli"
     args = [str(out), "--images", "20", "--seed", "0", "--procedural", str(CLASSES), "--size", "48"]
-    assert synthetic.main(args) == 0
+    assert synthetic_command(args) == 0
     assert capsys.readouterr().out.strip() == os.path.join(out, "annotations.csv")
     built = tables.read_table(out / "annotations.csv")
     first = tables.rows_take(table, np.arange(20))  # image k depends only on (seed, classes, k)

@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 import pcjax
 from pcjax.data import render as rendering
 from pcjax.data import synthetic
+from pcjax.data.synthetic.__main__ import main as synthetic_command
 from pcjax.data.table import read_table, validate_images
 from tests.support.examples import examples
 from tests.support.render_check import (
@@ -290,10 +291,10 @@ def test_build_dataset_rejects_bad_arguments(tmp_path):
 
 def test_command_line_writes_the_dataset_and_reports_progress(tmp_path, capsys):
     out = tmp_path / "cli"
-    assert synthetic.main([str(out), "--images", "5", "--seed", "2", "--size", "48"]) == 0
+    assert synthetic_command([str(out), "--images", "5", "--seed", "2", "--size", "48"]) == 0
     captured = capsys.readouterr()
     assert captured.out.strip() == os.path.join(out, "annotations.csv")
     assert "5/5 images" in captured.err and "images/s" in captured.err and "ETA" in captured.err
     assert len(read_table(out / "annotations.csv")["im_path"]) == 5
-    assert synthetic.main([str(out), "--images", "5", "--seed", "2"]) == 1  # exists: refused with a message
+    assert synthetic_command([str(out), "--images", "5", "--seed", "2"]) == 1  # exists: refused with a message
     assert "not empty" in capsys.readouterr().err
