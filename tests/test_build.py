@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 
 from pcjax.data import build
 from pcjax.data import table as tables
+from pcjax.data.build.__main__ import main as build_command
 from tests.support.examples import examples
 
 EMPTY = np.zeros((0, 0))  # MATLAB [] (how the datasets mark a missing value)
@@ -440,19 +441,19 @@ def test_progress_is_reported_per_image(objectnet_root):
 
 
 def test_command_line_writes_a_valid_table(pix3d_root, objectnet_root, tmp_path, capsys):
-    assert build.main(["pix3d", str(pix3d_root), "--check-images"]) == 0
+    assert build_command(["pix3d", str(pix3d_root), "--check-images"]) == 0
     written = tables.read_table(pix3d_root / "Pix3D.csv", root=pix3d_root)
     assert tables.num_rows(written) == 3
     out = tmp_path / "out" / "o3d.csv"
-    assert build.main(["objectnet3d", str(objectnet_root), "--out", str(out)]) == 0
+    assert build_command(["objectnet3d", str(objectnet_root), "--out", str(out)]) == 0
     assert list(tables.read_table(out)["cls_name"]) == ["bed", "sofa", "knife"]
     captured = capsys.readouterr()
     assert "images/s" in captured.err
     assert "images 4 (skipped: missing_annotation 1), rows 3; dropped: no_viewpoint 0" in captured.out
     os.remove(objectnet_root / "Images" / "n03.JPEG")
-    assert build.main(["objectnet3d", str(objectnet_root), "--out", str(out), "--check-images"]) == 1
+    assert build_command(["objectnet3d", str(objectnet_root), "--out", str(out), "--check-images"]) == 1
     assert "row 3 (line 4): image" in capsys.readouterr().err
-    assert build.main(["pix3d", str(tmp_path / "absent")]) == 1
+    assert build_command(["pix3d", str(tmp_path / "absent")]) == 1
     assert "pix3d.json: cannot read" in capsys.readouterr().err
 
 
@@ -460,14 +461,14 @@ def test_command_line_prints_the_counts_and_writes_them_beside_the_table(pix3d_r
     entries = json.loads(pix3d_root.joinpath("pix3d.json").read_text())
     entries[0]["bbox"] = [50, 4, 50, 65]
     pix3d_root.joinpath("pix3d.json").write_text(json.dumps(entries))
-    assert build.main(["pix3d", str(pix3d_root)]) == 0
+    assert build_command(["pix3d", str(pix3d_root)]) == 0
     out = capsys.readouterr().out
     assert "rows 3" in out and "kept but questionable: empty_box 1, elevation_out_of_range 0" in out
     report = json.loads((pix3d_root / "Pix3D.build.json").read_text())
     assert report == build.build_pix3d(pix3d_root)[1]
     assert str(pix3d_root / "Pix3D.build.json") in out
     csv_path = tmp_path / "strict" / "p.csv"
-    assert build.main(["pix3d", str(pix3d_root), "--strict", "--out", str(csv_path)]) == 0
+    assert build_command(["pix3d", str(pix3d_root), "--strict", "--out", str(csv_path)]) == 0
     out = capsys.readouterr().out
     assert "rows 2" in out and "dropped: empty_box 1" in out
     report = json.loads((tmp_path / "strict" / "p.build.json").read_text())

@@ -24,15 +24,11 @@ scipy (scipy.io.loadmat) is needed for the MATLAB datasets; it is imported only 
 import json
 import math
 import os
-import sys
 
 import numpy as np
 
-from pcjax import datasets
-from pcjax.cli import OneLineParser, check_outputs_apart
 from pcjax.data import table as tables
 from pcjax.files import atomic_write_bytes
-from pcjax.runlog import Progress
 
 
 class BuildError(ValueError):
@@ -510,55 +506,3 @@ def format_report(report: dict) -> str:
     return (
         f"images {report['images']}{skipped}, rows {report['rows']}; dropped: {_format_counts(report['dropped'])}{kept}"
     )
-
-
-# ----------------------------------------------------------------------------------------------
-# Command line
-
-
-def main(argv=None) -> int:
-    parser = OneLineParser(prog="python -m pcjax.data.build", description=__doc__.split("\n")[0])
-    buildable = {name: entry for name, entry in datasets.DATASETS.items() if entry.builder}
-    parser.add_argument("dataset", choices=sorted(buildable))
-    parser.add_argument("raw_root", help="folder of the raw download (im_path values are relative to it)")
-    parser.add_argument("--out", help="CSV to write (default RAW_ROOT/<Dataset>.csv); the report goes beside it")
-    parser.add_argument(
-        "--strict",
-        action="store_true",
-        help="drop questionable rows (all-zero viewpoints, empty boxes, angles out of range) instead of keeping them",
-    )
-    parser.add_argument("--check-images", action="store_true", help="also check that images exist and hold the boxes")
-    args = parser.parse_args(argv)
-    entry = buildable[args.dataset]
-    out = args.out or os.path.join(args.raw_root, entry.table_file)
-    try:
-        inputs = [("(raw download)", path) for path in raw_inputs(args.dataset, args.raw_root)]
-        check_outputs_apart([("--out", out), ("the build report", report_path(out))], inputs)
-        progress = Progress(0, label=args.dataset, every_s=2.0)
-        table, report = datasets.builder_of(entry)(args.raw_root, strict=args.strict, progress=progress)
-        tables.write_table(out, table)
-        write_report(report_path(out), report)
-    except ValueError as error:  # BuildError, TableError, an output that is an input
-        print(f"error: {error}", file=sys.stderr)
-        return 1
-    except OSError as error:  # e.g. a read-only --out folder
-        print(f"error: {error.filename or out}: cannot write the table ({error.strerror or error})", file=sys.stderr)
-        return 1
-    print(f"wrote {out}: {format_report(report)}; report {report_path(out)}")
-    if args.check_images:
-        problems = tables.validate_images(table, args.raw_root, out)
-        for message in problems[:20]:
-            print(message, file=sys.stderr)
-        if problems:
-            print(f"{len(problems)} image problems (first 20 shown)", file=sys.stderr)
-            return 1
-        print("images: all present, all boxes inside")
-    return 0
-
-
-if __name__ == "__main__":
-    # Under `python -m` this file is __main__, a second copy of the module: run the main of pcjax.data.build,
-    # whose BuildError is the class the builders raise.
-    from pcjax.data import build
-
-    sys.exit(build.main())
