@@ -6,12 +6,12 @@ import cv2
 import pytest
 
 from pcjax.data import procedural
-from pcjax.experiments import catalogue
+from pcjax.experiments.catalogue.__main__ import main as catalogue_command
 
 
 def test_catalogue_lists_every_class_with_its_scores_and_draws_fronts_at_azimuth_0(tmp_path):
     args = ["--out", str(tmp_path), "--classes", "5", "--images", "6", "--size", "32", "--workers", "1"]
-    assert catalogue.main(args) == 0
+    assert catalogue_command(args) == 0
     kept, rejected = procedural.generate(0, 5)
     text = (tmp_path / "catalogue.md").read_text()
     rows = [line for line in text.splitlines() if line.startswith("| b") or line.startswith("| n")]
@@ -27,7 +27,7 @@ def test_catalogue_lists_every_class_with_its_scores_and_draws_fronts_at_azimuth
 
 def test_bad_arguments_are_one_line(capsys):
     with pytest.raises(SystemExit) as stop:
-        catalogue.main(["--out", "x", "--classes", "0"])
+        catalogue_command(["--out", "x", "--classes", "0"])
     assert stop.value.code == 2
     error = capsys.readouterr().err
     assert "--classes" in error and len(error.strip().splitlines()) == 1

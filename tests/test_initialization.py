@@ -12,6 +12,7 @@ import pytest
 from pcjax import training
 from pcjax.config import RECIPES
 from pcjax.experiments import initialization
+from pcjax.experiments.initialization.__main__ import main as initialization_command
 from pcjax.pretrain import run as pretrain_run
 
 
@@ -76,7 +77,7 @@ def test_pretraining_runs_once_then_every_start_and_seed_and_a_restart_skips_fin
 def test_report_only_trains_nothing_and_names_the_missing_runs(tmp_path, monkeypatch):
     monkeypatch.setattr(pretrain_run, "pretrain", lambda *a, **k: pytest.fail("pretrained in --report-only"))
     monkeypatch.setattr(training, "train", lambda *a, **k: pytest.fail("trained in --report-only"))
-    assert initialization.main(["--out", str(tmp_path), "--seeds", "1", "--report-only"]) == 0
+    assert initialization_command(["--out", str(tmp_path), "--seeds", "1", "--report-only"]) == 0
     text = (tmp_path / "initialization.md").read_text()
     assert "Not run yet (2 of 2 runs): random, seed 0; MoCo v2, seed 0." in text
 

@@ -17,13 +17,11 @@ OUT/ablation.png (bars with error bars) and OUT/curves.png (every run's validati
 import dataclasses
 import json
 import os
-import sys
 import time
 
 import numpy as np
 
 from pcjax import config as configs
-from pcjax.cli import OneLineParser, int_at_least
 
 # variant name -> (TrainConfig changes, the paper's Table 5 row or None)
 VARIANTS = {
@@ -245,32 +243,3 @@ def run_ablation(base: configs.TrainConfig, out: str, seeds: int, say=print, tra
     curves_plot(os.path.join(out, "curves.png"), plan)
     say(text)
     return table
-
-
-def main(argv=None) -> int:
-    parser = OneLineParser(prog="python -m pcjax.experiments.ablation", description=__doc__.split("\n")[0])
-    parser.add_argument("--out", default=os.path.join("runs", "ablation"), help="ablation folder")
-    parser.add_argument("--recipe", default="demo", choices=sorted(configs.RECIPES), help="base recipe")
-    parser.add_argument("--seeds", type=int_at_least(1), help=f"seeds per variant (default {SEEDS}; --quick: 1)")
-    parser.add_argument("--epochs", type=int_at_least(1), help="epochs of every run (default: the recipe's)")
-    parser.add_argument("--quick", action="store_true", help=f"1 seed, {QUICK_EPOCHS} epochs: a check that it runs")
-    parser.add_argument(
-        "--report-only", action="store_true", help="train nothing: the table and plots of the finished runs so far"
-    )
-    args = parser.parse_args(argv)
-    seeds = args.seeds or (1 if args.quick else SEEDS)
-    recipe = configs.RECIPES[args.recipe]
-    epochs = args.epochs or (QUICK_EPOCHS if args.quick else recipe.epochs)
-    if seeds < 1 or epochs < 1:
-        parser.error("--seeds and --epochs must be >= 1")
-    base = with_epochs(recipe, epochs)
-    try:
-        run_ablation(base, args.out, seeds, train=not args.report_only)
-    except (ValueError, OSError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 1
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -19,13 +19,11 @@ error; the first epoch at which validation Acc30 reaches REACH), OUT/initializat
 
 import dataclasses
 import os
-import sys
 import time
 
 import numpy as np
 
 from pcjax import config as configs
-from pcjax.cli import OneLineParser, int_at_least
 from pcjax.experiments import ablation
 
 STARTS = ("random", "MoCo v2")
@@ -194,23 +192,3 @@ def run_initialization(base: configs.TrainConfig, out: str, seeds: int, say=prin
     ablation.curves_plot(os.path.join(out, "curves.png"), plan, names=STARTS)
     say(text)
     return table
-
-
-def main(argv=None) -> int:
-    parser = OneLineParser(prog="python -m pcjax.experiments.initialization", description=__doc__.split("\n")[0])
-    parser.add_argument("--out", default=os.path.join("runs", "init"), help="experiment folder")
-    parser.add_argument("--seeds", type=int_at_least(1), default=SEEDS, help=f"seeds per start (default {SEEDS})")
-    parser.add_argument(
-        "--report-only", action="store_true", help="train nothing: the table and curves of the finished runs so far"
-    )
-    args = parser.parse_args(argv)
-    try:
-        run_initialization(configs.RECIPES["demo"], args.out, args.seeds, train=not args.report_only)
-    except (ValueError, OSError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 1
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,0 +1,41 @@
+"""The command line of pcjax.experiments.ablation (usage in its docstring): the loss ablation, run or reported."""
+
+import os
+import sys
+
+from pcjax import config as configs
+from pcjax.cli import OneLineParser, int_at_least
+from pcjax.experiments import ablation
+
+
+def main(argv=None) -> int:
+    parser = OneLineParser(prog="python -m pcjax.experiments.ablation", description=ablation.__doc__.split("\n")[0])
+    parser.add_argument("--out", default=os.path.join("runs", "ablation"), help="ablation folder")
+    parser.add_argument("--recipe", default="demo", choices=sorted(configs.RECIPES), help="base recipe")
+    parser.add_argument(
+        "--seeds", type=int_at_least(1), help=f"seeds per variant (default {ablation.SEEDS}; --quick: 1)"
+    )
+    parser.add_argument("--epochs", type=int_at_least(1), help="epochs of every run (default: the recipe's)")
+    parser.add_argument(
+        "--quick", action="store_true", help=f"1 seed, {ablation.QUICK_EPOCHS} epochs: a check that it runs"
+    )
+    parser.add_argument(
+        "--report-only", action="store_true", help="train nothing: the table and plots of the finished runs so far"
+    )
+    args = parser.parse_args(argv)
+    seeds = args.seeds or (1 if args.quick else ablation.SEEDS)
+    recipe = configs.RECIPES[args.recipe]
+    epochs = args.epochs or (ablation.QUICK_EPOCHS if args.quick else recipe.epochs)
+    if seeds < 1 or epochs < 1:
+        parser.error("--seeds and --epochs must be >= 1")
+    base = ablation.with_epochs(recipe, epochs)
+    try:
+        ablation.run_ablation(base, args.out, seeds, train=not args.report_only)
+    except (ValueError, OSError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
