@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 
 from pcjax import onednn
+from pcjax.conv_geometry import conv_output_hw, pad_hw, strided_pixels
 
 BN_EPS = 1e-5
 BN_MOMENTUM = 0.1
@@ -27,11 +28,6 @@ CONV_IMPLS = ("xla", "onednn", "dot", "patches")
 # XLA's CPU convolution is pathologically slow when the output map is tiny (2x2 maps of a ResNet's last stages at
 # 32-64 px inputs: ~15x slower than 3x3 maps); there an explicit patches + matmul is several times faster.
 _PATCHES_MAX_OUTPUT_PIXELS = 4
-
-
-def conv_output_hw(hw, kernel_hw, *, stride: int = 1, padding: int = 0):
-    """Output (H', W') of a convolution with symmetric zero padding, as torch."""
-    return tuple((n + 2 * padding - k) // stride + 1 for n, k in zip(hw, kernel_hw, strict=True))
 
 
 def conv_impl(kernel_hw, out_hw, backend: str | None = None, dtype=jnp.float32) -> str:
@@ -90,17 +86,6 @@ def _contract_channels_bwd(residuals, dy):
 _contract_channels.defvjp(_contract_channels_fwd, _contract_channels_bwd)
 
 
-def _pad_hw(x, padding: int):
-    return x if not padding else jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
-
-
-def strided_pixels(x, stride: int, padding: int):
-    """The pixels a 1x1 convolution with `stride` and `padding` reads: x (N, H, W, C) zero-padded, then every
-    stride-th row and column -> (N, H', W', C)."""
-    x = _pad_hw(x, padding)
-    return x[:, ::stride, ::stride, :] if stride > 1 else x
-
-
 def _conv_dot(x, weight, stride: int, padding: int):
     """1x1 convolution as slice + matmul."""
     return _contract_channels(strided_pixels(x, stride, padding), weight[0, 0])
@@ -112,7 +97,7 @@ def _conv_patches(x, weight, stride: int, padding: int):
     which XLA computes as a convolution itself."""
     kh, kw, cin, cout = weight.shape
     ho, wo = conv_output_hw(x.shape[1:3], (kh, kw), stride=stride, padding=padding)
-    x = _pad_hw(x, padding)
+    x = pad_hw(x, padding)
     span_h, span_w = stride * (ho - 1) + 1, stride * (wo - 1) + 1
     columns = [x[:, i : i + span_h : stride, j : j + span_w : stride, :] for i in range(kh) for j in range(kw)]
     patches = columns[0] if len(columns) == 1 else jnp.concatenate(columns, axis=-1)
@@ -123,7 +108,14 @@ def conv2d(x, weight, *, stride: int = 1, padding: int = 0, impl: str | None = N
     """x: (N, H, W, C_in), weight: (kH, kW, C_in, C_out) -> (N, H', W', C_out); zero padding on each side as torch.
 
     impl: one of CONV_IMPLS ("dot": 1x1 kernels only; "onednn": float32 only); None picks `conv_impl(...)` for the
-    default backend. All give the same values up to float rounding (tests/test_speed_paths.py, tests/test_onednn.py)."""
+    default backend. All give the same values up to float rounding (tests/test_speed_paths.py, tests/test_onednn.py).
+
+    "onednn" with a 1x1 kernel and stride > 1 hands oneDNN a unit-stride convolution of the strided pixels (whose
+    gradient is then XLA's): oneDNN's own strided 1x1 weight gradient (its "reduce to unit stride" workspace) writes
+    past that workspace when C_in is below its channel block (16 with AVX-512, 8 with AVX2) and corrupts the heap
+    (oneDNN issue #6035, open; on 2.6.3 here with AVX-512 and 2-8 threads: C_in 1-15, in a sweep of maps up to 17 px
+    the even square ones), so pcjax.onednn's handlers refuse that geometry outright. Its cost: benchmarks/README.md,
+    "Where the time goes"."""
     kh, kw, _, _ = weight.shape
     weight = weight.astype(x.dtype)
     if impl is None:
@@ -132,6 +124,8 @@ def conv2d(x, weight, *, stride: int = 1, padding: int = 0, impl: str | None = N
     if impl == "onednn":
         if x.dtype != jnp.float32:
             raise ValueError(f"conv2d impl 'onednn' takes float32, not {x.dtype}")
+        if (kh, kw) == (1, 1) and stride > 1:  # pcjax.onednn refuses these (see above)
+            return onednn.conv2d(strided_pixels(x, stride, padding), weight, 1, 0)
         return onednn.conv2d(x, weight, stride, padding)
     if impl == "dot":
         if (kh, kw) != (1, 1):
@@ -142,7 +136,7 @@ def conv2d(x, weight, *, stride: int = 1, padding: int = 0, impl: str | None = N
     if impl != "xla":
         raise ValueError(f"unknown conv2d impl {impl!r}; expected one of {CONV_IMPLS}")
     if _single_output_with_unread_padding(x.shape[1:3], (kh, kw), stride, padding):
-        x, padding = _pad_hw(x, padding), 0
+        x, padding = pad_hw(x, padding), 0
     pads = ((padding, padding), (padding, padding))
     return jax.lax.conv_general_dilated(x, weight, (stride, stride), pads, dimension_numbers=("NHWC", "HWIO", "NHWC"))
 

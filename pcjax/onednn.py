@@ -30,6 +30,8 @@ from importlib import resources
 import jax
 import numpy as np
 
+from pcjax.conv_geometry import conv_output_hw
+
 ENV_MODE = "PCJAX_ONEDNN"
 ENV_ROOT = "PCJAX_ONEDNN_ROOT"
 SOURCE = "onednn_conv.cc"
@@ -157,34 +159,18 @@ def _call(name: str, out_shape, a, b, stride: int, padding: int):
     return call(a, b, stride=np.int64(stride), padding=np.int64(padding))
 
 
-def conv2d(x, w, stride: int, padding: int):
-    """x (N, H, W, C_in) float32, w (kH, kW, C_in, C_out) float32 -> (N, H', W', C_out), as nn.conv2d.
-
-    A 1x1 kernel with stride > 1 reaches oneDNN as a unit-stride convolution of the strided pixels (picked here, so
-    their gradient is XLA's): oneDNN's own strided 1x1 weight gradient (its "reduce to unit stride" workspace) writes
-    past that workspace when C_in is below its channel block (16 with AVX-512, 8 with AVX2) and corrupts the heap
-    (oneDNN issue #6035, open; on 2.6.3 here with AVX-512 and 2-8 threads: C_in 1-15, in a sweep of maps up to 17 px
-    the even square ones). The handlers refuse that geometry outright. Cost at ResNet-50's three strided 1x1
-    convolutions (B = 32): the same values, backward within 5 % of oneDNN's strided kernel."""
-    from pcjax.nn import strided_pixels  # here: pcjax.nn imports this module
-
-    if w.shape[:2] == (1, 1) and stride > 1:
-        return _conv2d(strided_pixels(x, stride, padding), w, 1, 0)
-    return _conv2d(x, w, stride, padding)
-
-
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
-def _conv2d(x, w, stride: int, padding: int):
-    """conv2d without the 1x1 rewrite: any other geometry, through the handlers."""
-    from pcjax.nn import conv_output_hw  # here: pcjax.nn imports this module
-
+def conv2d(x, w, stride: int, padding: int):
+    """x (N, H, W, C_in) float32, w (kH, kW, C_in, C_out) float32 -> (N, H', W', C_out), as nn.conv2d, through the
+    handlers. They refuse a 1x1 kernel with stride > 1 (oneDNN issue #6035): nn.conv2d sends those as unit-stride
+    convolutions of the strided pixels."""
     _load()
     ho, wo = conv_output_hw(x.shape[1:3], w.shape[:2], stride=stride, padding=padding)
     return _call("forward", (x.shape[0], ho, wo, w.shape[3]), x, w, stride, padding)
 
 
 def _conv2d_fwd(x, w, stride, padding):
-    return _conv2d(x, w, stride, padding), (x, w)
+    return conv2d(x, w, stride, padding), (x, w)
 
 
 def _conv2d_bwd(stride, padding, residuals, dy):
@@ -192,12 +178,12 @@ def _conv2d_bwd(stride, padding, residuals, dy):
     return _backward_data(dy, w, x.shape[1:3], stride, padding), _backward_weights(x, dy, w.shape[:2], stride, padding)
 
 
-_conv2d.defvjp(_conv2d_fwd, _conv2d_bwd)
+conv2d.defvjp(_conv2d_fwd, _conv2d_bwd)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
 def _backward_data(dy, w, in_hw, stride: int, padding: int):
-    """The input gradient of _conv2d: dy (N, H', W', C_out), w (kH, kW, C_in, C_out) -> (N, *in_hw, C_in)."""
+    """The input gradient of conv2d: dy (N, H', W', C_out), w (kH, kW, C_in, C_out) -> (N, *in_hw, C_in)."""
     _load()
     return _call("backward_data", (dy.shape[0], *in_hw, w.shape[2]), dy, w, stride, padding)
 
@@ -209,7 +195,7 @@ def _backward_data_fwd(dy, w, in_hw, stride, padding):
 def _backward_data_bwd(in_hw, stride, padding, residuals, g):
     # <backward_data(dy, w), g> = <dy, conv2d(g, w)>
     dy, w = residuals
-    return _conv2d(g, w, stride, padding), _backward_weights(g, dy, w.shape[:2], stride, padding)
+    return conv2d(g, w, stride, padding), _backward_weights(g, dy, w.shape[:2], stride, padding)
 
 
 _backward_data.defvjp(_backward_data_fwd, _backward_data_bwd)
@@ -217,7 +203,7 @@ _backward_data.defvjp(_backward_data_fwd, _backward_data_bwd)
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
 def _backward_weights(x, dy, kernel_hw, stride: int, padding: int):
-    """The kernel gradient of _conv2d: x (N, H, W, C_in), dy (N, H', W', C_out) -> (*kernel_hw, C_in, C_out)."""
+    """The kernel gradient of conv2d: x (N, H, W, C_in), dy (N, H', W', C_out) -> (*kernel_hw, C_in, C_out)."""
     _load()
     return _call("backward_weights", (*kernel_hw, x.shape[3], dy.shape[3]), x, dy, stride, padding)
 
@@ -229,7 +215,7 @@ def _backward_weights_fwd(x, dy, kernel_hw, stride, padding):
 def _backward_weights_bwd(kernel_hw, stride, padding, residuals, g):
     # <backward_weights(x, dy), g> = <dy, conv2d(x, g)>
     x, dy = residuals
-    return _backward_data(dy, g, x.shape[1:3], stride, padding), _conv2d(x, g, stride, padding)
+    return _backward_data(dy, g, x.shape[1:3], stride, padding), conv2d(x, g, stride, padding)
 
 
 _backward_weights.defvjp(_backward_weights_fwd, _backward_weights_bwd)

@@ -117,7 +117,7 @@ def test_the_handlers_refuse_shapes_that_do_not_fit_together():
 @pytest.mark.parametrize("kind", ["forward", "backward_data", "backward_weights"])
 def test_the_handlers_refuse_strided_1x1_kernels(kind):
     """oneDNN's strided 1x1 weight gradient writes past its workspace for C_in below its channel block (oneDNN issue
-    #6035: heap corruption, seen here as a worker crash in 1 of 3 runs of the per-layer test). pcjax.onednn.conv2d
+    #6035: heap corruption, seen here as a worker crash in 1 of 3 runs of the per-layer test). pcjax.nn.conv2d
     never sends that geometry; a direct call gets an error, not a corrupted heap."""
     x, w, dy = jnp.ones((1, 10, 10, 5)), jnp.ones((1, 1, 5, 4)), jnp.ones((1, 5, 5, 4))
     operands, out_shape = {
