@@ -26,7 +26,7 @@ def conv2d_init(key, in_channels: int, out_channels: int, kernel_size: int):
 
 CONV_IMPLS = ("xla", "onednn", "dot", "patches")
 # XLA's CPU convolution is pathologically slow when the output map is tiny (2x2 maps of a ResNet's last stages at
-# 32-64 px inputs: ~15x slower than 3x3 maps); there an explicit patches + matmul is several times faster.
+# 32-64 px inputs); there an explicit patches + matmul is faster (benchmarks/README.md, "Where the time goes").
 _PATCHES_MAX_OUTPUT_PIXELS = 4
 
 
@@ -36,8 +36,8 @@ def conv_impl(kernel_hw, out_hw, backend: str | None = None, dtype=jnp.float32) 
 
     - "xla": lax.conv_general_dilated, the plain path (every non-CPU backend: cuDNN and friends);
     - "onednn": every float32 convolution on the CPU when pcjax.onednn's extension builds (oneDNN installed; the
-      PCJAX_ONEDNN setting): oneDNN's kernels, forward and both gradients, are faster than XLA's on every ResNet
-      convolution measured (benchmarks/README.md);
+      PCJAX_ONEDNN setting): oneDNN's kernels, forward and both gradients (benchmarks/README.md compares them
+      with XLA's per ResNet convolution);
     - without oneDNN, "dot": 1x1 kernels on the CPU, a strided slice then one matrix product
       (N·H'·W', C_in) @ (C_in, C_out): XLA's CPU dot kernels beat its convolution kernels on these (about half of
       ResNet-50's FLOPs);
@@ -61,8 +61,8 @@ def _contract_channels(x, matrix):
 
     The backward pass is written out as two more 2-D products, dx = dy @ matrixᵀ and dmatrix = xᵀ @ dy (one
     dot_general contracting the N·H·W rows of both): autodiff's own transposes of a 4-D dot_general made XLA's CPU
-    backend materialise a transposed copy of dy, fused into batch norm's backward, for every weight gradient; written
-    out, the ResNet-50 224 px B = 2 train step went from 0.69x to 1.02x PyTorch eager (benchmarks/README.md)."""
+    backend materialise a transposed copy of dy, fused into batch norm's backward, for every weight gradient (what that
+    cost the train step: benchmarks/README.md)."""
     return _matmul_rows(x, matrix)
 
 
@@ -222,7 +222,7 @@ def max_pool_3x3_s2(x, *, impl: str | None = None):
     maximum of each window in row-major order, as torch's (and XLA's select-and-scatter).
 
     impl: "xla" (reduce_window and its autodiff: a select-and-scatter, which XLA's CPU backend expands into a
-    scatter over iotas of the whole padded input, about 8 % of a ResNet-50 train step) or "masks" (the same
+    scatter over iotas of the whole padded input; its cost: benchmarks/README.md) or "masks" (the same
     gradient as nine masked, interior-padded copies of the output gradient, summed in one fusion); None: "masks"
     on the CPU, "xla" elsewhere (tests/test_nn.py checks they agree, ties included)."""
     if impl is None:

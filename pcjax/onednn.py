@@ -1,7 +1,7 @@
 """Convolutions through oneDNN on the CPU: an optional extension that pcjax builds on first use.
 
-XLA's CPU convolution kernels take 1.4-2.3x the time of oneDNN's (the library PyTorch uses) on the backward passes of
-ResNet-50's convolutions (benchmarks/README.md). Where oneDNN is installed, pcjax compiles `onednn_conv.cc` (three
+oneDNN is the library PyTorch runs its CPU convolutions on; benchmarks/README.md ("Where the time goes") has its
+kernels against XLA's on ResNet-50's convolutions. Where oneDNN is installed, pcjax compiles `onednn_conv.cc` (three
 XLA FFI handlers: forward, backward-data, backward-weights) with the system C++ compiler against jaxlib's FFI
 headers, once, into `$XDG_CACHE_HOME/pcjax/onednn/` (else ~/.cache/pcjax/onednn; a few seconds), and
 `pcjax.nn.conv2d` sends float32 convolutions on the CPU there.
