@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from pcjax import nn, onednn
-from tests.test_speed_paths import ROOT, assert_close, needs_onednn
+from tests.support.cli_runs import REPO
+from tests.support.conv_checks import assert_close, needs_onednn
 
 
 def test_mode_reads_the_setting_and_refuses_unknown_values():
@@ -48,8 +49,8 @@ def test_a_failed_build_names_the_command_and_leaves_no_file(tmp_path):
 
 
 def _in_fresh_interpreter(code: str, tmp_path, **env):
-    environ = {**os.environ, "XDG_CACHE_HOME": str(tmp_path), "PYTHONPATH": ROOT, **env}
-    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, env=environ)
+    environ = {**os.environ, "XDG_CACHE_HOME": str(tmp_path), "PYTHONPATH": str(REPO), **env}
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, env=environ)
 
 
 CHOICE = "from pcjax import nn, onednn; print(nn.conv_impl((3, 3), (56, 56), 'cpu'), onednn.status()['reason'])"
@@ -191,10 +192,10 @@ def test_primitives_built_on_one_thread_run_on_another():
 def _run_ok(script: str, hung: str):
     """Runs `script` in a fresh interpreter with two CPU devices; it must exit 0 and print ok (a crash is a failure
     here, not a lost test worker)."""
-    env = {**os.environ, "PYTHONPATH": ROOT, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    env = {**os.environ, "PYTHONPATH": str(REPO), "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
     try:
         done = subprocess.run(
-            [sys.executable, "-c", script], capture_output=True, text=True, cwd=ROOT, env=env, timeout=240
+            [sys.executable, "-c", script], capture_output=True, text=True, cwd=REPO, env=env, timeout=240
         )
     except subprocess.TimeoutExpired:
         pytest.fail(hung)

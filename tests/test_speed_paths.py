@@ -23,9 +23,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pcjax import model, nn, onednn, platform, resnet
+from tests.support.cli_runs import REPO
+from tests.support.conv_checks import assert_close, needs_onednn
 from tests.support.examples import examples
-
-needs_onednn = pytest.mark.skipif(not onednn.enabled(), reason=f"oneDNN extension: {onednn.status()['reason']}")
 
 FWD_TOL, GRAD_TOL = 1e-5, 2e-5
 ROUNDING_TOL = 1e-5  # of the sum of absolute products behind an element (one layer; _check_impl)
@@ -34,13 +34,6 @@ ROUNDING_TOL = 1e-5  # of the sum of absolute products behind an element (one la
 # magnitude, against 1.0e-6 / 7.9e-6 / 1.1e-5 for XLA's own kernels: rounding, up to about twice XLA's. A wrong
 # padding, stride or layout gives errors of order 1 (the per-layer tests above).
 ACCURACY_FACTOR = {"xla-kernels": 2.0, "onednn": 3.0}
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def assert_close(got, want, tol):
-    got, want = np.asarray(got, np.float64), np.asarray(want, np.float64)
-    scale = max(float(np.abs(want).max()), 1e-30)
-    np.testing.assert_allclose(got, want, rtol=1e-5, atol=tol * scale)
 
 
 def conv_and_grads(impl, x, w, stride, padding, cotangent):
@@ -286,9 +279,9 @@ def test_compilation_cache_choices_that_do_not_touch_jax():
 
 def _fresh_interpreter(code, tmp_path, **env_changes):
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR")}
-    env.update({"XDG_CACHE_HOME": str(tmp_path), "JAX_PLATFORMS": "cpu", "PYTHONPATH": ROOT}, **env_changes)
+    env.update({"XDG_CACHE_HOME": str(tmp_path), "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(REPO)}, **env_changes)
     env = {k: v for k, v in env.items() if v is not None}
-    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, cwd=ROOT)
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, cwd=REPO)
     assert done.returncode == 0, done.stderr
     return json.loads(done.stdout.strip().splitlines()[-1])
 
