@@ -13,6 +13,7 @@ from pcjax.cli import above as _above
 from pcjax.cli import at_least as _at_least
 from pcjax.cli import check_fields, option
 from pcjax.cli import flag_of as flag_of  # re-exported: the flag of a TrainConfig field
+from pcjax.datasets import trainable
 from pcjax.limits import (
     DEFAULT_IMAGE_SIZE,
     MIN_IMAGE_SIZE,
@@ -37,7 +38,7 @@ class TrainConfig:
     lr / 10 from epoch 12, PoseNCE κ = 1, τ = 0.5, linear weighting, flip and ±15° rotation)."""
 
     dataset: str | None = _option(
-        None, "pascal3d | objectnet3d | synthetic | path of an annotation table (CSV)", trajectory=True
+        None, f"{' | '.join(trainable())} | path of an annotation table (CSV)", trajectory=True
     )
     data_root: str | None = _option(None, "dataset folder; table image paths are relative to it")
     synthetic_images: int = _option(

@@ -1,8 +1,11 @@
 """The dataset registry: everything pcjax knows about a dataset, in one entry.
 
 A `Dataset` names its table file under the data root, its classes in the paper's order, the key of its section of
-the paper's figures, which rows it trains on and which it evaluates (in named groups), and how its table is built.
-Adding a dataset is one entry of `DATASETS`. Any other annotation table (a CSV path) is the generic "table" kind.
+the paper's figures, which rows it trains on and which it evaluates (in named groups), and how its table is made:
+rendered (the built-in sets) or built from a raw download (a `Builder`: the function, the download's list files and
+the row rules of its report). Adding a dataset, raw ones included, is one entry of `DATASETS`: the command lines
+(train.py, evaluate.py, python -m pcjax.data.build) and their help read the registry. Any other annotation table (a
+CSV path) is the generic "table" kind.
 """
 
 import importlib
@@ -24,6 +27,26 @@ def _default_eval_groups(table) -> dict:
 
 
 @dataclass(frozen=True)
+class Builder:
+    """How `python -m pcjax.data.build` makes a dataset's table from its raw download.
+
+    function: "module:function", f(raw_root, *, strict, progress) -> (table, report); pcjax.data.build's builders
+        collect rows and report with `pcjax.data.build.Collector`, which reads the rules below.
+    inputs: the download's files the builder reads besides per-image annotations (paths under the raw root): what
+        the table and report written must not overwrite.
+    questionable: the row checks (names of tables.FLAG_REASONS) whose rows are kept and counted, or dropped with
+        --strict.
+    always_dropped: reasons of the objects always left out; images_skipped: reasons of the images skipped (counted).
+    """
+
+    function: str
+    inputs: tuple = ()
+    questionable: tuple = tables.FLAG_REASONS
+    always_dropped: tuple = ()
+    images_skipped: tuple = ()
+
+
+@dataclass(frozen=True)
 class Dataset:
     """One dataset.
 
@@ -35,7 +58,7 @@ class Dataset:
     test_rows: callable(table) -> the rows evaluate.py evaluates, or None: the eval groups together.
     class_groups: callable(table) -> {group name: classes} whose class means evaluate.py reports beside the mean
         over all classes (ObjectNet3D: novel, base, all).
-    builder: "module:function" building the table from the raw download, or None.
+    builder: a `Builder` making the table from the raw download, or None.
     render: "module:function" rendering the whole dataset into --data-root when its table is absent (the built-in
         synthetic sets): f(root, *, images, progress) -> table path; or None.
     """
@@ -48,7 +71,7 @@ class Dataset:
     eval_groups: Callable = _default_eval_groups
     test_rows: Callable | None = None
     class_groups: Callable = lambda table: {}
-    builder: str | None = None
+    builder: Builder | None = None
     render: str | None = None
     test_only_reason: str = ""
 
@@ -68,7 +91,7 @@ def _objectnet3d_class_groups(table) -> dict:
     return {
         "novel": novel,
         "base": tables.objectnet3d_base_classes(table),
-        "all": tables.evaluation_classes("objectnet3d", table),
+        "all": tables.objectnet3d_classes(table),
     }
 
 
@@ -115,6 +138,9 @@ def _procedural_groups(table) -> dict:
     }
 
 
+_VOC_LISTS = "PASCAL/VOCdevkit/VOC2012/ImageSets/Main"  # Pascal3D+'s copy of VOC2012's per-class image lists
+_NOT_ZERO_VIEWPOINT = tuple(reason for reason in tables.FLAG_REASONS if reason != "zero_viewpoint")
+
 DATASETS = {
     d.name: d
     for d in (
@@ -123,18 +149,28 @@ DATASETS = {
             "Pascal3D.csv",
             classes=lambda table: tables.PASCAL3D_CLASSES,
             paper_key="pascal3d",
-            builder="pcjax.data.build:build_pascal3d",
+            builder=Builder(  # only Pascal3D+'s reference script has an all-zero viewpoint test
+                "pcjax.data.build:build_pascal3d",
+                inputs=tuple(f"{_VOC_LISTS}/{cls}_val.txt" for cls in tables.PASCAL3D_CLASSES),
+                always_dropped=("no_viewpoint",),
+            ),
         ),
         Dataset(
             "objectnet3d",
             "ObjectNet3D.csv",
-            classes=lambda table: tables.evaluation_classes("objectnet3d", table),
+            classes=tables.objectnet3d_classes,
             paper_key="objectnet3d_novel",
             train_rows=_objectnet3d_train,
             eval_groups=lambda table: {"novel": tables.zero_shot_eval(table)},
             test_rows=lambda table: tables.select(table, split="val"),
             class_groups=_objectnet3d_class_groups,
-            builder="pcjax.data.build:build_objectnet3d",
+            builder=Builder(
+                "pcjax.data.build:build_objectnet3d",
+                inputs=tuple(f"Image_sets/{subset}.txt" for subset in ("train", "val", "test")),
+                questionable=_NOT_ZERO_VIEWPOINT,
+                always_dropped=("no_viewpoint",),
+                images_skipped=("missing_annotation",),
+            ),
         ),
         Dataset(
             "pix3d",
@@ -142,7 +178,7 @@ DATASETS = {
             classes=lambda table: tables.PIX3D_CLASSES,
             paper_key="pix3d",
             train_rows=None,
-            builder="pcjax.data.build:build_pix3d",
+            builder=Builder("pcjax.data.build:build_pix3d", inputs=("pix3d.json",), questionable=_NOT_ZERO_VIEWPOINT),
             test_only_reason="Pix3D is test-only in the paper: train on Pascal3D+, then run evaluate.py on Pix3D",
         ),
         Dataset(
@@ -183,7 +219,17 @@ def builder_of(entry: Dataset):
     report)."""
     if entry.builder is None:
         raise ValueError(f"{entry.name} has no builder")
-    return _function(entry.builder)
+    return _function(entry.builder.function)
+
+
+def buildable() -> dict:
+    """{name: Dataset} of the registered datasets built from a raw download (python -m pcjax.data.build)."""
+    return {name: entry for name, entry in DATASETS.items() if entry.builder is not None}
+
+
+def trainable() -> dict:
+    """{name: Dataset} of the registered datasets that have training rows (train.py)."""
+    return {name: entry for name, entry in DATASETS.items() if entry.train_rows is not None}
 
 
 def resolve(dataset: str, data_root: str | None):

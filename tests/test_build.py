@@ -12,6 +12,7 @@ import scipy.io
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from pcjax import datasets
 from pcjax.data import build
 from pcjax.data import table as tables
 from pcjax.data.build.__main__ import main as build_command
@@ -536,3 +537,68 @@ def test_an_out_that_is_the_raw_annotations_is_refused_before_building(pix3d_roo
         code, _, err = _run_build("pix3d", pix3d_root, "--out", out)
         _one_line_error(code, err, f"--out {out} is the input (raw download) {pix3d_root / 'pix3d.json'}")
     assert pix3d_root.joinpath("pix3d.json").read_bytes() == before
+
+
+# ----------------------------------------------------------------------------------------------
+# A raw dataset is one registry entry
+
+
+def build_toy(root, *, strict=False, progress=None):
+    """The builder of the toy download: toy.json, a list of {"image", "class", "set", "azimuth", "box"} objects;
+    objects without a class are dropped (no_class)."""
+    with open(os.path.join(root, "toy.json"), encoding="utf-8") as handle:
+        objects = json.load(handle)
+    collector = build.Collector("toy", strict, len(objects), progress)
+    for index, obj in enumerate(objects):
+        if obj["class"] is None:
+            collector.drop("no_class")
+        else:
+            left, upper, right, lower = obj["box"]
+            row = tables.table_row(
+                source="toy", set=obj["set"], cls_name=obj["class"], im_name=obj["image"], cad_index="0",
+                azimuth=obj["azimuth"], elevation=10.0, inplane_rotation=0.0, left=left, upper=upper, right=right,
+                lower=lower, distance=0.0, im_path=obj["image"],
+            )  # fmt: skip
+            collector.add(row, f"toy.json: object {index}")
+        collector.image_done()
+    return collector.result()
+
+
+TOY = datasets.Dataset(
+    "toy",
+    "Toy.csv",
+    classes=lambda table: ("cube", "ball"),
+    train_rows=lambda table, *, shot=None, seed=0: tables.select(table, split="train", exclude=("ball",)),
+    builder=datasets.Builder(
+        f"{__name__}:build_toy", inputs=("toy.json",), questionable=("empty_box",), always_dropped=("no_class",)
+    ),
+)
+
+
+def test_a_toy_raw_dataset_registered_as_one_entry_builds_and_reads_through_the_registry(tmp_path, monkeypatch):
+    monkeypatch.setitem(datasets.DATASETS, "toy", TOY)  # no other file knows about it
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    objects = [
+        {"image": "a.jpg", "class": "ball", "set": "train", "azimuth": 10.0, "box": [1, 1, 9, 9]},
+        {"image": "b.jpg", "class": "cube", "set": "train", "azimuth": 20.0, "box": [1, 1, 9, 9]},
+        {"image": "c.jpg", "class": "cube", "set": "val", "azimuth": 30.0, "box": [5, 5, 5, 9]},  # empty: questionable
+        {"image": "d.jpg", "class": None, "set": "val", "azimuth": 40.0, "box": [1, 1, 9, 9]},
+        {"image": "e.jpg", "class": "ball", "set": "val", "azimuth": 50.0, "box": [1, 1, 9, 9]},
+    ]
+    (raw / "toy.json").write_text(json.dumps(objects))
+    for name in "abcde":
+        cv2.imwrite(str(raw / f"{name}.jpg"), np.zeros((12, 12, 3), np.uint8))
+    assert build_command(["toy", str(raw)]) == 0  # python -m pcjax.data.build toy RAW: the choice is the registry's
+    report = json.loads((raw / "Toy.build.json").read_text())
+    assert report["dropped"] == {"no_class": 1} and report["kept_questionable"] == {"empty_box": 1}
+    assert build_command(["toy", str(raw), "--out", str(raw / "toy.json")]) == 1  # its inputs are protected
+    assert json.loads((raw / "toy.json").read_text()) == objects
+
+    entry, table_path, root = datasets.resolve("toy", str(raw))  # --dataset toy --data-root RAW
+    table = tables.read_table(table_path, root=root)
+    assert entry is TOY and datasets.class_order(entry, table) == ("cube", "ball")
+    assert list(datasets.training_rows(entry, table)["im_name"]) == ["b.jpg"]
+    assert list(datasets.testing_rows(entry, table)["im_name"]) == ["e.jpg"]  # the empty box is never evaluated
+    assert build_command(["toy", str(raw), "--strict", "--out", str(tmp_path / "strict.csv")]) == 0
+    assert list(tables.read_table(tmp_path / "strict.csv")["im_name"]) == ["a.jpg", "b.jpg", "e.jpg"]

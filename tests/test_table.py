@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
+from pcjax import datasets
 from pcjax.data import table as tables
 
 
@@ -344,7 +345,7 @@ def test_zero_and_few_shot_helpers():
     few = tables.few_shot_train(table, shot=3, seed=0)
     assert tables.num_rows(few) == 15 and set(few["cls_name"]) == set(classes)
     assert tables.objectnet3d_base_classes(table) == ("car", "sofa")
-    order = tables.evaluation_classes("objectnet3d", table)
+    order = tables.objectnet3d_classes(table)
     assert order[:2] == ("car", "sofa") and set(order[2:]) == novel and len(order) == 22
 
 
@@ -352,11 +353,9 @@ def test_class_lists():
     assert len(tables.PASCAL3D_CLASSES) == 12 and len(set(tables.PASCAL3D_CLASSES)) == 12
     assert len(tables.PIX3D_CLASSES) == 9 and len(set(tables.PIX3D_CLASSES)) == 9
     assert len(set(tables.OBJECTNET3D_NOVEL_CLASSES)) == 20
-    assert tables.evaluation_classes("pix3d") == tables.PIX3D_CLASSES
-    with pytest.raises(ValueError, match="needs the table"):
-        tables.evaluation_classes("objectnet3d")
-    with pytest.raises(ValueError, match="unknown dataset"):
-        tables.evaluation_classes("kitti")
+    assert datasets.DATASETS["pix3d"].classes(None) == tables.PIX3D_CLASSES  # the registry names each class list
+    assert datasets.DATASETS["pascal3d"].classes(None) == tables.PASCAL3D_CLASSES
+    assert datasets.DATASETS["objectnet3d"].classes is tables.objectnet3d_classes
 
 
 # ----------------------------------------------------------------------------------------------

@@ -501,20 +501,10 @@ def few_shot_train(table, shot: int = 10, seed: int = 0):
     return select(table, split="train", shot=shot, seed=seed)
 
 
-def evaluation_classes(dataset: str, table=None):
-    """Class order of the reference's per-class evaluation for "pascal3d", "objectnet3d" or "pix3d".
-
-    ObjectNet3D: the base classes of `table` (sorted), then the 20 novel ones (needs `table`).
-    """
-    if dataset == "pascal3d":
-        return PASCAL3D_CLASSES
-    if dataset == "pix3d":
-        return PIX3D_CLASSES
-    if dataset == "objectnet3d":
-        if table is None:
-            raise ValueError("evaluation_classes('objectnet3d') needs the table to list its base classes")
-        return objectnet3d_base_classes(table) + OBJECTNET3D_NOVEL_CLASSES
-    raise ValueError(f"unknown dataset {dataset!r}; expected pascal3d, objectnet3d or pix3d")
+def objectnet3d_classes(table):
+    """ObjectNet3D's class order in the reference's per-class evaluation: the base classes of `table` (sorted), then
+    the 20 novel ones."""
+    return objectnet3d_base_classes(table) + OBJECTNET3D_NOVEL_CLASSES
 
 
 # ----------------------------------------------------------------------------------------------

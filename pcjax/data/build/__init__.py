@@ -1,6 +1,6 @@
 """Annotation tables from the raw Pascal3D+, ObjectNet3D and Pix3D downloads (the reference's semantics).
 
-    python -m pcjax.data.build pascal3d|objectnet3d|pix3d RAW_ROOT [--out CSV] [--strict] [--check-images]
+    python -m pcjax.data.build DATASET RAW_ROOT [--out CSV] [--strict] [--check-images]   # pascal3d, objectnet3d, pix3d
 
 Rows follow the reference's create_annotation scripts: one row per annotated object, degrees as the
 datasets store them, `im_path` relative to RAW_ROOT. Difficult objects and elevation = 90 rows are kept
@@ -27,6 +27,7 @@ import os
 
 import numpy as np
 
+from pcjax import datasets
 from pcjax.data import table as tables
 from pcjax.files import atomic_write_bytes
 
@@ -136,41 +137,32 @@ def _objectnet3d_has_keypoints(obj) -> int:
     return int(anchors is not None and anchors.ndim >= 1 and anchors.shape[0] > 0)
 
 
-# Questionable rows each builder checks for (names of tables.FLAG_REASONS, in that order). Only Pascal3D+'s
-# reference script has an all-zero viewpoint test.
-QUESTIONABLE = {
-    "pascal3d": tables.FLAG_REASONS,
-    "objectnet3d": tuple(reason for reason in tables.FLAG_REASONS if reason != "zero_viewpoint"),
-    "pix3d": tuple(reason for reason in tables.FLAG_REASONS if reason != "zero_viewpoint"),
-}
-# Objects each builder always drops, and images it skips (per reason).
-ALWAYS_DROPPED = {"pascal3d": ("no_viewpoint",), "objectnet3d": ("no_viewpoint",), "pix3d": ()}
-IMAGES_SKIPPED = {"pascal3d": (), "objectnet3d": ("missing_annotation",), "pix3d": ()}
-
-
 def new_report(dataset: str, strict: bool) -> dict:
-    """Zero counts of a build of `dataset`, the JSON-ready dict every builder returns beside its table.
+    """Zero counts of a build of the registered dataset `dataset`, the JSON-ready dict every builder returns beside
+    its table; the reasons are its registry entry's (pcjax.datasets.Builder).
 
     images: images (Pix3D: entries) read; images_skipped: {reason: images}; rows: rows in the table;
     dropped: {reason: objects left out}; kept_questionable: {reason: rows kept although questionable}.
-    Each object counts once, under its first reason. The QUESTIONABLE reasons are under kept_questionable
+    Each object counts once, under its first reason. The questionable reasons are under kept_questionable
     by default and under dropped when strict.
     """
-    questionable = dict.fromkeys(QUESTIONABLE[dataset], 0)
+    rules = datasets.DATASETS[dataset].builder
+    questionable = dict.fromkeys(rules.questionable, 0)
     return {
         "dataset": dataset,
         "strict": strict,
         "images": 0,
-        "images_skipped": dict.fromkeys(IMAGES_SKIPPED[dataset], 0),
+        "images_skipped": dict.fromkeys(rules.images_skipped, 0),
         "rows": 0,
-        "dropped": {**dict.fromkeys(ALWAYS_DROPPED[dataset], 0), **(questionable if strict else {})},
+        "dropped": {**dict.fromkeys(rules.always_dropped, 0), **(questionable if strict else {})},
         "kept_questionable": {} if strict else questionable,
     }
 
 
-def _questionable_filter(table, dataset: str, strict: bool):
-    """(table, {reason: rows}): `table` without its QUESTIONABLE rows when strict, else unchanged; counts per reason."""
-    flags = tables.row_flags(table, QUESTIONABLE[dataset])
+def _questionable_filter(table, reasons: tuple, strict: bool):
+    """(table, {reason: rows}): `table` without its rows flagged for `reasons` (tables.row_flags) when strict, else
+    unchanged; counts per reason."""
+    flags = tables.row_flags(table, reasons)
     counts = {reason: int(mask.sum()) for reason, mask in flags.items()}
     if not strict:
         return table, counts
@@ -180,17 +172,19 @@ def _questionable_filter(table, dataset: str, strict: bool):
     return tables.rows_take(table, ~questionable), counts
 
 
-class _Collector:
-    """Accumulates rows and the report of a build, calling progress(images_done, images_total).
+class Collector:
+    """Accumulates the rows and the report of a build of the registered dataset `dataset` (`new_report`), calling
+    progress(images_done, images_total): what a builder uses, whatever its download's layout.
 
-    rows: rows collected so far, before strict drops the questionable ones; where: the text naming each row's
-    source (file and object or entry), for the row checks.
+    columns: the rows collected so far, before strict drops the questionable ones; where: the text naming each
+    row's source (file and object or entry), for the row checks.
     """
 
     def __init__(self, dataset: str, strict: bool, total_images: int, progress):
         self.columns = {name: [] for name in tables.COLUMNS}
         self.where = []
         self.report = new_report(dataset, strict)
+        self.questionable = datasets.DATASETS[dataset].builder.questionable
         self.total_images = total_images
         self.progress = progress
 
@@ -212,7 +206,7 @@ class _Collector:
             self.progress(self.report["images"], self.total_images)
 
     def result(self):
-        """(table, report) with the QUESTIONABLE rows counted, and dropped when strict. Every row is checked first
+        """(table, report) with the questionable rows counted, and dropped when strict. Every row is checked first
         with the rules of the table reader (tables.check_rows), so a table written here reads back."""
         report = self.report
         table = tables.from_columns(self.columns)
@@ -220,7 +214,7 @@ class _Collector:
             tables.check_rows(table, lambda index: self.where[index])
         except tables.TableError as error:
             raise BuildError(str(error)) from None
-        table, counts = _questionable_filter(table, report["dataset"], report["strict"])
+        table, counts = _questionable_filter(table, self.questionable, report["strict"])
         report["dropped" if report["strict"] else "kept_questionable"].update(counts)
         report["rows"] = tables.num_rows(table)
         return table, report
@@ -336,7 +330,7 @@ def build_pascal3d(root, *, classes=tables.PASCAL3D_CLASSES, strict=False, progr
     has_keypoints = 1 when the object has named anchors. report: see `new_report`.
     """
     jobs = _pascal3d_jobs(root, classes)
-    collector = _Collector("pascal3d", strict, len(jobs), progress)
+    collector = Collector("pascal3d", strict, len(jobs), progress)
     for subset, database, cls, image in jobs:
         im_name = image.split(".")[0]
         folder = f"{cls}_{database}"
@@ -375,7 +369,7 @@ def build_objectnet3d(root, *, strict=False, progress=None):
     for subset in OBJECTNET3D_SUBSETS:
         names = _read_list(os.path.join(root, "Image_sets", f"{subset}.txt"))
         jobs.extend((subset, name) for name in names)
-    collector = _Collector("objectnet3d", strict, len(jobs), progress)
+    collector = Collector("objectnet3d", strict, len(jobs), progress)
     for subset, im_name in jobs:
         mat_path = os.path.join(root, "Annotations", f"{im_name}.mat")
         if not os.path.exists(mat_path):
@@ -464,7 +458,7 @@ def build_pix3d(root, *, strict=False, progress=None):
         raise BuildError(f"{path}: cannot read Pix3D annotations: {error}") from error
     if not isinstance(entries, list):
         raise BuildError(f"{path}: expected a JSON list of annotations")
-    collector = _Collector("pix3d", strict, len(entries), progress)
+    collector = Collector("pix3d", strict, len(entries), progress)
     for index, entry in enumerate(entries):
         if not isinstance(entry, dict):
             raise BuildError(f"{path}: entry {index} is not an object")
@@ -472,17 +466,6 @@ def build_pix3d(root, *, strict=False, progress=None):
         collector.add(_pix3d_row(entry, where), where)
         collector.image_done()
     return collector.result()
-
-
-def raw_inputs(dataset: str, root) -> list:
-    """The files of the raw download the builder of `dataset` reads besides its per-image annotations (which
-    no output name can match: .mat files): what the outputs must not overwrite."""
-    if dataset == "pix3d":
-        return [os.path.join(root, "pix3d.json")]
-    if dataset == "objectnet3d":
-        return [os.path.join(root, "Image_sets", f"{subset}.txt") for subset in OBJECTNET3D_SUBSETS]
-    voc = os.path.join(root, "PASCAL", "VOCdevkit", "VOC2012", "ImageSets", "Main")
-    return [os.path.join(voc, f"{cls}_val.txt") for cls in tables.PASCAL3D_CLASSES]
 
 
 def report_path(csv_path) -> str:

@@ -13,7 +13,7 @@ from pcjax.runlog import Progress
 
 def main(argv=None) -> int:
     parser = OneLineParser(prog="python -m pcjax.data.build", description=build.__doc__.split("\n")[0])
-    buildable = {name: entry for name, entry in datasets.DATASETS.items() if entry.builder}
+    buildable = datasets.buildable()
     parser.add_argument("dataset", choices=sorted(buildable))
     parser.add_argument("raw_root", help="folder of the raw download (im_path values are relative to it)")
     parser.add_argument("--out", help="CSV to write (default RAW_ROOT/<Dataset>.csv); the report goes beside it")
@@ -27,7 +27,7 @@ def main(argv=None) -> int:
     entry = buildable[args.dataset]
     out = args.out or os.path.join(args.raw_root, entry.table_file)
     try:
-        inputs = [("(raw download)", path) for path in build.raw_inputs(args.dataset, args.raw_root)]
+        inputs = [("(raw download)", os.path.join(args.raw_root, path)) for path in entry.builder.inputs]
         check_outputs_apart([("--out", out), ("the build report", build.report_path(out))], inputs)
         progress = Progress(0, label=args.dataset, every_s=2.0)
         table, report = datasets.builder_of(entry)(args.raw_root, strict=args.strict, progress=progress)
