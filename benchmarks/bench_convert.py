@@ -7,7 +7,7 @@ best of the repeats), where its time goes, the whole command line in a fresh int
 the reverse direction, and the plain-PyTorch equivalent: the PoseContrast repository's own re-save of a MoCo
 file (torch.load, keep encoder_q, torch.save).
 
-    python benchmarks/bench_convert.py [--repeats 3]
+    python -m benchmarks.bench_convert [--repeats 3]
 """
 
 import argparse
@@ -15,12 +15,12 @@ import os
 import subprocess
 import sys
 import tempfile
-import time
 
 import torch
 
 from convert import core, layout, torch_files
 from pcjax import model as pc_model
+from reference.timing import Timer, fastest
 
 TARGET_S = 3.0
 
@@ -46,17 +46,6 @@ def moco_v2_checkpoint(seed: int = 0) -> dict:
     return {"epoch": 800, "arch": "resnet50", "state_dict": state_dict, "optimizer": {"state": {}, "param_groups": []}}
 
 
-def timed(function):
-    start_wall, start_cpu = time.perf_counter(), time.process_time()
-    function()
-    return time.perf_counter() - start_wall, time.process_time() - start_cpu
-
-
-def best(repeats: int, function) -> tuple:
-    runs = [timed(function) for _ in range(repeats)]
-    return min(runs)
-
-
 def plain_torch_resave(src: str, dst: str) -> None:
     """What the PoseContrast repository does with a MoCo file: keep encoder_q's tensors, save them again."""
     obj = torch.load(src, map_location="cpu", weights_only=True)
@@ -76,25 +65,24 @@ def main() -> int:
         torch.save(moco_v2_checkpoint(), src)
         print(f"input: ResNet-50 MoCo v2 layout, {os.path.getsize(src) / 1e6:.0f} MB; {os.cpu_count()} CPU cores")
 
-        first_wall, first_cpu = timed(lambda: core.convert_to_safetensors(src, dst))
-        wall, cpu = best(args.repeats, lambda: core.convert_to_safetensors(src, dst))
+        with Timer() as first:
+            core.convert_to_safetensors(src, dst)
+        best = fastest(lambda: core.convert_to_safetensors(src, dst), args.repeats)
+        wall = best.wall_s
         print(
-            f"library convert_to_safetensors: first call {first_wall:.2f} s (CPU {first_cpu:.2f} s), "
-            f"best of {args.repeats} {wall:.2f} s (CPU {cpu:.2f} s); output {os.path.getsize(dst) / 1e6:.0f} MB"
+            f"library convert_to_safetensors: first call {first.wall_s:.2f} s (CPU {first.cpu_s:.2f} s), "
+            f"best of {args.repeats} {wall:.2f} s (CPU {best.cpu_s:.2f} s); output {os.path.getsize(dst) / 1e6:.0f} MB"
         )
 
-        stages = {}
-        start = time.perf_counter()
+        stages, clock = {}, Timer()
         checkpoint = torch_files.identify(torch_files.read_torch_file(src), src)
-        stages["read + recognise"] = time.perf_counter() - start
-        start = time.perf_counter()
+        stages["read + recognise"] = clock.lap()
         layouts = {"encoder": layout.expected_layout("encoder", "resnet50")}
         layout.check_parts({"encoder": checkpoint.encoder}, layouts, checkpoint.prefix, src)
         params, state = layout.torch_to_pytrees({"encoder": checkpoint.encoder}, layouts)
-        stages["check + transpose"] = time.perf_counter() - start
-        start = time.perf_counter()
+        stages["check + transpose"] = clock.lap()
         pc_model.save(dst, params, state, {"source": "bench"})
-        stages["write safetensors (fsync)"] = time.perf_counter() - start
+        stages["write safetensors (fsync)"] = clock.lap()
         total = sum(stages.values())
         for name, seconds in stages.items():
             print(f"  {name:<28}{seconds:>7.2f} s {seconds / total:>6.1%}")
@@ -102,9 +90,9 @@ def main() -> int:
         command = [sys.executable, "-m", "convert", src, dst]
         runs = []
         for _ in range(max(1, args.repeats - 1)):
-            start = time.perf_counter()
-            done = subprocess.run(command, capture_output=True, text=True)
-            runs.append(time.perf_counter() - start)
+            with Timer() as timer:
+                done = subprocess.run(command, capture_output=True, text=True)
+            runs.append(timer.wall_s)
             if done.returncode != 0:
                 print(done.stdout + done.stderr)
                 return 1
@@ -115,17 +103,17 @@ def main() -> int:
         )
 
         back = os.path.join(folder, "back.pth")
-        reverse_wall, _ = best(args.repeats, lambda: core.save_torch_checkpoint(back, *core.read_weights(dst)))
-        print(f"reverse (weights file -> torch state_dict): {reverse_wall:.2f} s")
+        reverse = fastest(lambda: core.save_torch_checkpoint(back, *core.read_weights(dst)), args.repeats)
+        print(f"reverse (weights file -> torch state_dict): {reverse.wall_s:.2f} s")
 
         plain = os.path.join(folder, "plain.pth")
-        plain_wall, plain_cpu = best(args.repeats, lambda: plain_torch_resave(src, plain))
+        plain_torch = fastest(lambda: plain_torch_resave(src, plain), args.repeats)
         print(
-            f"plain PyTorch re-save of encoder_q (the reference's convert_pretrain): {plain_wall:.2f} s "
-            f"(CPU {plain_cpu:.2f} s) -> ratio library / plain torch = {wall / plain_wall:.2f}"
+            f"plain PyTorch re-save of encoder_q (the reference's convert_pretrain): {plain_torch.wall_s:.2f} s "
+            f"(CPU {plain_torch.cpu_s:.2f} s) -> ratio library / plain torch = {wall / plain_torch.wall_s:.2f}"
         )
-        verdict = "met" if first_wall < TARGET_S else "MISSED"
-        print(f"target: conversion under {TARGET_S:.0f} s: {verdict} ({first_wall:.2f} s first call)")
+        verdict = "met" if first.wall_s < TARGET_S else "MISSED"
+        print(f"target: conversion under {TARGET_S:.0f} s: {verdict} ({first.wall_s:.2f} s first call)")
     return 0
 
 

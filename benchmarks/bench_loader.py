@@ -4,7 +4,7 @@ and the same sample built with plain PIL + numpy the way the reference's dataset
 
 A "sample" is one object: its original, flipped, rotated and positive views (4 normalised 224x224 crops).
 
-    python benchmarks/bench_loader.py [--images 96] [--batch 16] [--size 224] [--workers 1 2]
+    python -m benchmarks.bench_loader [--images 96] [--batch 16] [--size 224] [--workers 1 2]
 """
 
 import argparse
@@ -13,7 +13,6 @@ import multiprocessing
 import os
 import sys
 import tempfile
-import time
 
 import cv2
 import numpy as np
@@ -21,6 +20,7 @@ from PIL import Image, ImageEnhance, ImageFilter
 
 from pcjax.data import augment, loader
 from pcjax.data import table as tables
+from reference.timing import Timer
 
 SEED = 0
 EPOCH = 0
@@ -83,12 +83,12 @@ def make_dataset(root, count, rng):
 
 def run_threads(table, root, args, workers):
     """(wall seconds, CPU seconds of all threads) to produce the epoch's batches with the loader's thread pool."""
-    wall, cpu = time.perf_counter(), time.process_time()
-    for _ in loader.train_batches(
-        table, root, batch_size=args.batch, seed=SEED, epoch=EPOCH, image_size=args.size, workers=workers
-    ):
-        pass
-    return time.perf_counter() - wall, time.process_time() - cpu
+    with Timer() as timer:
+        for _ in loader.train_batches(
+            table, root, batch_size=args.batch, seed=SEED, epoch=EPOCH, image_size=args.size, workers=workers
+        ):
+            pass
+    return timer.wall_s, timer.cpu_s
 
 
 _WORKER = {}
@@ -106,11 +106,13 @@ def _process_init(table, root, size, cv2_threads):
 
 def _process_sample(row):
     """One sample's views in a worker process, and the worker's CPU seconds for it."""
-    cpu = time.process_time()
-    image = loader.load_image(_WORKER["paths"][row])
-    rng = loader.sample_rng(SEED, EPOCH, int(row))
-    views = loader.train_views(image, _WORKER["boxes"][row], _WORKER["angles"][row], rng, image_size=_WORKER["size"])
-    return views, time.process_time() - cpu
+    with Timer() as timer:
+        image = loader.load_image(_WORKER["paths"][row])
+        rng = loader.sample_rng(SEED, EPOCH, int(row))
+        views = loader.train_views(
+            image, _WORKER["boxes"][row], _WORKER["angles"][row], rng, image_size=_WORKER["size"]
+        )
+    return views, timer.cpu_s
 
 
 def run_processes(table, root, args, workers, pool):
@@ -118,18 +120,18 @@ def run_processes(table, root, args, workers, pool):
     samples pickled back to the parent and stacked there (what a DataLoader without shared memory does)."""
     order = loader.epoch_permutation(tables.num_rows(table), SEED, EPOCH)
     steps = loader.steps_per_epoch(len(order), args.batch)
-    wall, cpu = time.perf_counter(), time.process_time()
     worker_cpu = 0.0
-    results = pool.imap(_process_sample, order[: steps * args.batch], chunksize=2)
-    for _ in range(steps):
-        samples = []
-        for _ in range(args.batch):
-            views, seconds = next(results)
-            samples.append(views)
-            worker_cpu += seconds
-        batch = {name: np.stack([sample[name] for sample in samples]) for name in VIEWS}
-        assert batch["original"].shape[0] == args.batch
-    return time.perf_counter() - wall, time.process_time() - cpu + worker_cpu
+    with Timer() as timer:
+        results = pool.imap(_process_sample, order[: steps * args.batch], chunksize=2)
+        for _ in range(steps):
+            samples = []
+            for _ in range(args.batch):
+                views, seconds = next(results)
+                samples.append(views)
+                worker_cpu += seconds
+            batch = {name: np.stack([sample[name] for sample in samples]) for name in VIEWS}
+            assert batch["original"].shape[0] == args.batch
+    return timer.wall_s, timer.cpu_s + worker_cpu
 
 
 def best_of(repeats, run):
@@ -171,21 +173,21 @@ def breakdown(table, root, args):
 
             def timed(name, fn, totals=totals):
                 def wrapper(*a, **k):
-                    start = time.thread_time()
-                    out = fn(*a, **k)
-                    totals[name] += time.thread_time() - start
+                    with Timer() as timer:
+                        out = fn(*a, **k)
+                    totals[name] += timer.thread_s
                     return out
 
                 return wrapper
 
             for name, module, attr in STAGES:
                 setattr(module, attr, timed(name, originals[name]))
-            start = time.thread_time()
-            for row in range(n):
-                rng = loader.sample_rng(SEED, EPOCH, row)
-                image = loader.load_image(paths[row])
-                loader.train_views(image, boxes[row], angles[row], rng, image_size=args.size, out=batch)
-            totals["other (rng, python)"] = time.thread_time() - start - sum(totals.values())
+            with Timer() as timer:
+                for row in range(n):
+                    rng = loader.sample_rng(SEED, EPOCH, row)
+                    image = loader.load_image(paths[row])
+                    loader.train_views(image, boxes[row], angles[row], rng, image_size=args.size, out=batch)
+            totals["other (rng, python)"] = timer.thread_s - sum(totals.values())
             best = totals if best is None else {name: min(best[name], totals[name]) for name in totals}
     finally:
         for name, module, attr in STAGES:
@@ -241,10 +243,10 @@ def time_pil_reference(table, root, args):
     n = tables.num_rows(table)
     best = math.inf
     for _ in range(args.repeats):
-        start = time.thread_time()
-        for row in range(n):
-            pil_reference_sample(paths[row], boxes[row], loader.sample_rng(SEED, EPOCH, row), args.size)
-        best = min(best, (time.thread_time() - start) / n)
+        with Timer() as timer:
+            for row in range(n):
+                pil_reference_sample(paths[row], boxes[row], loader.sample_rng(SEED, EPOCH, row), args.size)
+        best = min(best, timer.thread_s / n)
     return best
 
 

@@ -11,7 +11,6 @@ boxes per frame, logged 20 ms after its frame; a random ResNet-18 at 32 px. Each
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -19,15 +18,12 @@ import tempfile
 import cv2
 import numpy as np
 
+from reference.memory import rss_mib
+from reference.timing import Timer
+
 FRAME_NS = 33_333_333
 T0 = 1_700_000_000 * 10**9
 SAMPLES = 8  # RSS samples per run
-
-
-def rss_mib() -> float:
-    """Current resident set size of this process, MiB (Linux /proc)."""
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
 def synthetic_frame(rng, height: int, width: int) -> np.ndarray:
@@ -84,8 +80,6 @@ def write_weights(path) -> None:
 
 def child(weights: str, recording: str, out: str, frames: int) -> dict:
     """Annotate `recording` in this process -> {"samples": [[frames done, RSS MiB], ...], "peak_mib", "frames"}."""
-    import time
-
     from pcjax import evaluation
     from pcjax import mcap as pcjax_mcap
 
@@ -96,25 +90,23 @@ def child(weights: str, recording: str, out: str, frames: int) -> dict:
         if done % every == 0 or done == frames:
             samples.append([done, round(rss_mib(), 1)])
 
-    start = time.perf_counter()
-    report = pcjax_mcap.annotate_recording(
-        params,
-        state,
-        recording,
-        out,
-        image_topics=["/camera/image"],
-        boxes_topic="/detections",
-        image_size=32,
-        batch_size=32,
-        progress=progress,
-    )
-    seconds = time.perf_counter() - start
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+    with Timer() as timer:
+        report = pcjax_mcap.annotate_recording(
+            params,
+            state,
+            recording,
+            out,
+            image_topics=["/camera/image"],
+            boxes_topic="/detections",
+            image_size=32,
+            batch_size=32,
+            progress=progress,
+        )
     return {
         "samples": samples,
-        "peak_mib": round(peak, 1),
+        "peak_mib": round(rss_mib(peak=True), 1),
         "frames": report.frames,
-        "frames_per_s": round(report.frames / seconds, 1),
+        "frames_per_s": round(report.frames / timer.wall_s, 1),
     }
 
 

@@ -5,7 +5,7 @@ CPU time, with OpenCV limited to one thread; where a sample's time goes (scene s
 rendering, JPEG encoding); and, as the plain floor that any dataset writer pays, the ratio of the build to JPEG
 encoding and writing the same images alone.
 
-    python benchmarks/bench_synthetic.py [--images 2000] [--size 128]
+    python -m benchmarks.bench_synthetic [--images 2000] [--size 128]
 """
 
 import argparse
@@ -13,40 +13,34 @@ import os
 import shutil
 import sys
 import tempfile
-import time
 
 import cv2
 import numpy as np
 
 from pcjax.data import render as rendering
 from pcjax.data import synthetic
+from reference.timing import Timer
 
 TARGET_IMAGES_PER_S = 200.0
-
-
-def timed(function):
-    start_wall, start_cpu = time.perf_counter(), time.process_time()
-    result = function()
-    return time.perf_counter() - start_wall, time.process_time() - start_cpu, result
 
 
 def stage_times(images: int, size: int, seed: int = 0) -> dict:
     """Mean milliseconds per sample of each stage of render_sample + JPEG encoding."""
     totals = dict.fromkeys(("scene", "background", "render", "box", "jpeg"), 0.0)
     for index in range(images):
-        t0 = time.perf_counter()
+        clock = Timer()
         rng = np.random.default_rng([seed, index])
         scene = synthetic.sample_scene(rng, size)
-        t1 = time.perf_counter()
+        laps = [clock.lap()]
         background = synthetic.random_background(rng, size)
-        t2 = time.perf_counter()
+        laps.append(clock.lap())
         image, mask = synthetic.render_scene(scene, background)
-        t3 = time.perf_counter()
+        laps.append(clock.lap())
         rendering.mask_box(mask)
-        t4 = time.perf_counter()
+        laps.append(clock.lap())
         synthetic._encode_jpeg(image)
-        t5 = time.perf_counter()
-        for name, seconds in zip(totals, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4), strict=True):
+        laps.append(clock.lap())
+        for name, seconds in zip(totals, laps, strict=True):
             totals[name] += seconds
     return {name: 1e3 * seconds / images for name, seconds in totals.items()}
 
@@ -71,11 +65,12 @@ def main(argv=None) -> int:
 
     work = tempfile.mkdtemp(prefix="bench_synthetic-")
     try:
-        wall, cpu, _ = timed(
-            lambda: synthetic.build_dataset(os.path.join(work, "set"), images=args.images, seed=0, size=args.size)
-        )
+        with Timer() as build:
+            synthetic.build_dataset(os.path.join(work, "set"), images=args.images, seed=0, size=args.size)
         rendered = [synthetic.render_sample(0, k, args.size)[0] for k in range(args.images)]
-        floor_wall, floor_cpu, _ = timed(lambda: write_only(os.path.join(work, "floor"), rendered, args.size))
+        with Timer() as floor:
+            write_only(os.path.join(work, "floor"), rendered, args.size)
+        wall, cpu, floor_wall, floor_cpu = build.wall_s, build.cpu_s, floor.wall_s, floor.cpu_s
     finally:
         shutil.rmtree(work)
     stages = stage_times(min(args.images, 1000), args.size)

@@ -12,10 +12,10 @@ marked with *.
 
 import argparse
 import os
-import statistics
-import time
 
 import numpy as np
+
+from reference.timing import median_seconds
 
 # (input side, C_in, C_out, kernel, stride): the convolutions that carry ResNet-50's FLOPs at 224 px
 LAYERS = (
@@ -33,16 +33,6 @@ LAYERS = (
 )
 
 
-def median_seconds(fn, reps: int) -> float:
-    fn()
-    times = []
-    for _ in range(reps):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
-
-
 def jax_timings(x, w, cotangent, stride: int, padding: int, impl: str, reps: int):
     """(forward s, backward s) of pcjax.nn.conv2d with `impl`; backward = both gradients given the cotangent (the
     convolution is linear, so its VJP needs no forward pass and XLA leaves it out)."""
@@ -56,8 +46,8 @@ def jax_timings(x, w, cotangent, stride: int, padding: int, impl: str, reps: int
     forward = jax.jit(conv)
     grads = jax.jit(lambda x, w, cotangent: jax.vjp(conv, x, w)[1](cotangent))
     x, w, cotangent = jax.device_put((x, w, cotangent))  # on the device once, as activations are
-    fwd = median_seconds(lambda: jax.block_until_ready(forward(x, w)), reps)
-    return fwd, median_seconds(lambda: jax.block_until_ready(grads(x, w, cotangent)), reps)
+    fwd = median_seconds(lambda: jax.block_until_ready(forward(x, w)), reps, warmup=1)
+    return fwd, median_seconds(lambda: jax.block_until_ready(grads(x, w, cotangent)), reps, warmup=1)
 
 
 def torch_timings(x, w, cotangent, stride: int, padding: int, reps: int):
@@ -75,8 +65,8 @@ def torch_timings(x, w, cotangent, stride: int, padding: int, reps: int):
         y = torch.nn.functional.conv2d(xt, wt, stride=stride, padding=padding)
         torch.autograd.grad(y, (xt, wt), gt)
 
-    fwd = median_seconds(forward, reps)
-    return fwd, max(median_seconds(forward_backward, reps) - fwd, 0.0)
+    fwd = median_seconds(forward, reps, warmup=1)
+    return fwd, max(median_seconds(forward_backward, reps, warmup=1) - fwd, 0.0)
 
 
 def main(argv=None) -> int:

@@ -13,29 +13,19 @@ numpy; optax is used when present, else the same Adam-L2 is written out here (to
 import argparse
 import json
 import os
-import statistics
 import sys
-import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
 from benchmarks.workloads import loader_batch, recipe_batch, torch_train_step  # noqa: E402  (after the path)
+from reference.timing import Timer, median_seconds  # noqa: E402
 
 ARCH, SIZE = "resnet50", 224
 RECIPE_BATCH = int(os.environ.get("GPU_BENCH_BATCH", 32))  # the env variables and --arch / --size: CPU smoke tests
 PASCAL3D_TRAIN_OBJECTS, EPOCHS = 28_648, 15
 INFER_BATCH = int(os.environ.get("GPU_BENCH_INFER_BATCH", 256))
-
-
-def timed(run, steps):
-    times = []
-    for _ in range(steps):
-        start = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def train_row(precision: str, batch: int, step_s: float, **extra) -> dict:
@@ -106,9 +96,9 @@ def _jax_step(b, precision):
         carry[0] = tuple(out)
         jax.block_until_ready(metrics)
 
-    start = time.perf_counter()
-    run()
-    compile_s = time.perf_counter() - start
+    with Timer() as first_call:
+        run()
+    compile_s = first_call.wall_s
     stats = jax.local_devices()[0].memory_stats() or {}
     return run, compile_s, stats.get("peak_bytes_in_use"), stats.get("bytes_limit")
 
@@ -139,7 +129,7 @@ def run_jax(steps):
     out = {"framework": "jax", "devices": [str(d) for d in jax.devices()], "train": [], "inference": []}
     for precision in ("f32", "bf16"):
         run, compile_s, peak, limit = _jax_step(RECIPE_BATCH, precision)
-        sec = timed(run, steps)
+        sec = median_seconds(run, steps)
         out["train"].append(train_row(precision, RECIPE_BATCH, sec, compile_s=compile_s, peak_bytes=peak))
         print(
             f"jax train {precision} B={RECIPE_BATCH}: {RECIPE_BATCH / sec:8.1f} originals/s "
@@ -152,7 +142,7 @@ def run_jax(steps):
             while fill > RECIPE_BATCH:
                 try:
                     run, compile_s, peak2, _ = _jax_step(fill, precision)
-                    sec = timed(run, max(3, steps // 2))
+                    sec = median_seconds(run, max(3, steps // 2))
                     del run
                     break
                 except Exception as error:  # XLA's RESOURCE_EXHAUSTED
@@ -167,7 +157,7 @@ def run_jax(steps):
                     flush=True,
                 )
         run = _jax_inference(INFER_BATCH, precision)
-        sec = timed(run, steps)
+        sec = median_seconds(run, steps)
         out["inference"].append({"precision": precision, "batch": INFER_BATCH, "images_per_s": INFER_BATCH / sec})
         print(f"jax inference {precision} B={INFER_BATCH}: {INFER_BATCH / sec:8.0f} img/s", flush=True)
     return out
@@ -220,7 +210,7 @@ def run_torch(steps):
     for precision in ("f32", "bf16"):
         torch.cuda.reset_peak_memory_stats()
         run = _torch_step(RECIPE_BATCH, precision)
-        sec = timed(run, steps)
+        sec = median_seconds(run, steps)
         peak = torch.cuda.max_memory_allocated()
         out["train"].append(train_row(precision, RECIPE_BATCH, sec, peak_bytes=peak))
         print(f"torch train {precision} B={RECIPE_BATCH}: {RECIPE_BATCH / sec:8.1f} originals/s, peak {peak}")
@@ -230,7 +220,7 @@ def run_torch(steps):
         while fill > RECIPE_BATCH:
             try:
                 run = _torch_step(fill, precision)
-                sec = timed(run, max(3, steps // 2))
+                sec = median_seconds(run, max(3, steps // 2))
                 del run
                 break
             except torch.OutOfMemoryError:
@@ -241,7 +231,7 @@ def run_torch(steps):
             print(f"torch train {precision} B={fill} (fills the card): {fill / sec:8.1f} originals/s", flush=True)
         torch.cuda.empty_cache()
         run = _torch_inference(INFER_BATCH, precision)
-        sec = timed(run, steps)
+        sec = median_seconds(run, steps)
         out["inference"].append({"precision": precision, "batch": INFER_BATCH, "images_per_s": INFER_BATCH / sec})
         print(f"torch inference {precision} B={INFER_BATCH}: {INFER_BATCH / sec:8.0f} img/s", flush=True)
         del run

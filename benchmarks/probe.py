@@ -13,28 +13,10 @@ and the RSS before the first step (weights and batch allocated, nothing run).
 import argparse
 import json
 import os
-import resource
 import sys
-import time
 
-
-def _status_mb(field: str) -> float:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith(field + ":"):
-                return int(line.split()[1]) / 1024
-    return float("nan")
-
-
-def _rss_mb() -> float:
-    return _status_mb("VmRSS")
-
-
-def _peak_mb() -> float:
-    """Peak RSS of this interpreter: VmHWM (Linux). Not ru_maxrss, which Linux carries over from the parent across
-    fork + exec, so every probe started from a big benchmark process would report the parent's peak."""
-    peak = _status_mb("VmHWM")
-    return peak if peak == peak else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+from reference.memory import rss_mib
+from reference.timing import Timer
 
 
 def compile_probe(args) -> dict:
@@ -46,21 +28,17 @@ def compile_probe(args) -> dict:
     from pcjax import model
 
     entries_before = len(os.listdir(args.cache)) if os.path.isdir(args.cache) else 0
-    start = time.perf_counter()
+    clock = Timer()
     trees = jax.jit(model.init, static_argnums=1)(jax.random.key(0), args.arch)
     step, carry, batch = jax_step_inputs(args.arch, args.size, args.batch, trees=trees)
     jax.block_until_ready((carry, batch))
-    setup_s = time.perf_counter() - start
-
-    start = time.perf_counter()
+    setup_s = clock.lap()
     lowered = step.lower(*carry, batch)
-    lower_s = time.perf_counter() - start
-    start = time.perf_counter()
+    lower_s = clock.lap()
     compiled = lowered.compile()
-    compile_s = time.perf_counter() - start
-    start = time.perf_counter()
+    compile_s = clock.lap()
     jax.block_until_ready(compiled(*carry, batch))
-    first_step_s = time.perf_counter() - start
+    first_step_s = clock.lap()
     entries_after = len(os.listdir(args.cache)) if os.path.isdir(args.cache) else 0
     return {
         "setup_s": setup_s,
@@ -69,7 +47,7 @@ def compile_probe(args) -> dict:
         "first_step_s": first_step_s,
         "cache_entries_before": entries_before,
         "cache_entries_after": entries_after,
-        "peak_rss_mb": _peak_mb(),
+        "peak_rss_mb": rss_mib(peak=True),
         "settings": {k: v for k, v in pcjax.platform.settings().items() if k != "cpu"},
     }
 
@@ -84,7 +62,7 @@ def rss_probe(args) -> dict:
 
         params, state = jax.jit(model.init, static_argnums=1)(jax.random.key(0), args.arch)
         jax.block_until_ready((params, state))
-        before = _rss_mb()
+        before = rss_mib()
         run, _ = workloads.jax_train_step(args.arch, args.size, args.batch, trees=(params, state))
         del params, state
     else:
@@ -96,12 +74,17 @@ def rss_probe(args) -> dict:
 
         encoder = ResNet(args.arch)
         models = (encoder, head_of(encoder.feature_dim, seed=1))
-        before = _rss_mb()
+        before = rss_mib()
         run = workloads.torch_train_step(args.arch, args.size, args.batch, models=models)
         run()
     for _ in range(args.steps - 1):
         run()
-    return {"framework": args.framework, "rss_before_mb": before, "peak_rss_mb": _peak_mb(), "rss_after_mb": _rss_mb()}
+    return {
+        "framework": args.framework,
+        "rss_before_mb": before,
+        "peak_rss_mb": rss_mib(peak=True),
+        "rss_after_mb": rss_mib(),
+    }
 
 
 def main(argv=None) -> int:

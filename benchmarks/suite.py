@@ -24,7 +24,8 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import time
+
+from reference.timing import Timer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -59,9 +60,9 @@ def alternate(runs: dict, reps: int) -> dict:
     for rep in range(reps):
         order = names[rep % len(names) :] + names[: rep % len(names)]
         for name in order:
-            start = time.perf_counter()
-            runs[name]()
-            times[name].append(time.perf_counter() - start)
+            with Timer() as timer:
+                runs[name]()
+            times[name].append(timer.wall_s)
     return times
 
 
@@ -314,7 +315,7 @@ def main(argv=None) -> int:
     print(f"{m['date']}  {m['cpu']['model']}, {m['cpu']['cores']} cores, flags {' '.join(m['cpu']['flags'])}")
     print(f"jax {m['jax']} ({', '.join(m['jax_devices'])}), torch {m['torch']} ({m['torch_threads']} threads); "
           f"pcjax settings {m['pcjax_settings']}; {onednn_line(m['onednn'])}")  # fmt: skip
-    started = time.perf_counter()
+    clock = Timer()
     figs = report["figures"]
     if args.quick:
         figs.append(train_figure("resnet50", 224, 2, reps))
@@ -332,7 +333,7 @@ def main(argv=None) -> int:
         figs.append(compile_figure("resnet50", 224, 8, cold=True))
         figs.append(rss_figure("resnet50", 224, 8))
         report["other"] = other_benchmarks(args.quick)
-    report["wall_s"] = time.perf_counter() - started
+    report["wall_s"] = clock.wall_s
     table = markdown(report)
     print(f"\n{table}\n(total {report['wall_s']:.0f} s)")
     from pcjax.files import atomic_write_bytes

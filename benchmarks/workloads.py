@@ -21,6 +21,8 @@ import os
 
 import numpy as np
 
+from reference.timing import Timer
+
 ARCH, SIZE = "resnet50", 224  # the paper's encoder and crop size
 LR = 1e-4
 
@@ -85,8 +87,6 @@ def jax_step_inputs(arch: str, size: int, b: int, precision: str = "f32", trees=
 
 def jax_train_step(arch: str, size: int, b: int, precision: str = "f32", trees=None):
     """(run, compile_seconds): run() takes one pcjax training step on a fixed device batch."""
-    import time
-
     import jax
 
     step, carry, batch = jax_step_inputs(arch, size, b, precision, trees)
@@ -97,9 +97,9 @@ def jax_train_step(arch: str, size: int, b: int, precision: str = "f32", trees=N
         carry[0] = out
         jax.block_until_ready(metrics)
 
-    start = time.perf_counter()
-    run()  # trace + compile (or load from the persistent cache) + the first step
-    return run, time.perf_counter() - start
+    with Timer() as first_call:
+        run()  # trace + compile (or load from the persistent cache) + the first step
+    return run, first_call.wall_s
 
 
 def torch_train_step(
@@ -133,8 +133,6 @@ def torch_train_step(
 
 def jax_inference(arch: str, size: int, b: int, trees=None, fold_batch_norm: bool = True):
     """(run, compile_seconds): run() predicts the viewpoints of b crops with pcjax.model.predict."""
-    import time
-
     import jax
 
     from pcjax import fold, model
@@ -148,9 +146,9 @@ def jax_inference(arch: str, size: int, b: int, trees=None, fold_batch_norm: boo
     def run():
         model.predict(params, state, images).block_until_ready()
 
-    start = time.perf_counter()
-    run()
-    return run, time.perf_counter() - start
+    with Timer() as first_call:
+        run()
+    return run, first_call.wall_s
 
 
 class _TorchPredictor:
@@ -220,8 +218,6 @@ def moco_views(b: int, size: int, seed: int = 0):
 
 def jax_moco_step(arch: str, size: int, b: int, queue: int, module=None):
     """(run, compile_seconds): run() takes one pcjax MoCo v2 step on a fixed device batch."""
-    import time
-
     import jax
 
     from pcjax import moco
@@ -241,9 +237,9 @@ def jax_moco_step(arch: str, size: int, b: int, queue: int, module=None):
         carry[0] = out
         jax.block_until_ready(metrics)
 
-    start = time.perf_counter()
-    run()
-    return run, time.perf_counter() - start
+    with Timer() as first_call:
+        run()
+    return run, first_call.wall_s
 
 
 def torch_moco_step(arch: str, size: int, b: int, queue: int, module=None):

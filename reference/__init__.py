@@ -1,6 +1,10 @@
-"""Independent references shared by tests/ and benchmarks/: PyTorch versions of the ResNet and PoseContrast head
-(torch_models.py), of the paper's training step (torch_recipe.py) and of the official MoCo v2 step (torch_moco.py),
-written independently of pcjax, the other side of every torch comparison.
+"""Independent references and measurement helpers, shared by tests/ and benchmarks/.
+
+- torch_models.py, torch_recipe.py, torch_moco.py: PyTorch versions of the ResNet and PoseContrast head, of the
+  paper's training step and of the official MoCo v2 step, written independently of pcjax: the other side of every
+  torch comparison;
+- timing.py: the one timer of the benchmarks (wall, process-CPU and thread-CPU seconds); memory.py: the one
+  resident-memory reader.
 
 Importing this package imports nothing else: torch is imported only by the torch_* modules.
 """

@@ -1,0 +1,47 @@
+"""reference.timing and reference.memory, the benchmarks' timer and resident-memory reader."""
+
+import time
+
+import numpy as np
+
+from reference.memory import rss_mib
+from reference.timing import Timer, fastest, median_seconds, repeat
+
+
+def test_timer_measures_wall_cpu_and_thread_time_of_its_block():
+    with Timer() as timer:
+        time.sleep(0.05)
+        busy = time.thread_time() + 0.03
+        while time.thread_time() < busy:
+            pass
+    done = timer.wall_s
+    assert done >= 0.08 and timer.thread_s >= 0.03 and timer.cpu_s >= 0.03  # the sleep costs no CPU time
+    assert timer.cpu_s < done - 0.04
+    time.sleep(0.01)
+    assert timer.wall_s == done  # stopped at the end of the block
+
+
+def test_laps_split_the_time_since_the_start():
+    clock = Timer()
+    time.sleep(0.02)
+    first = clock.lap()
+    time.sleep(0.01)
+    second = clock.lap()
+    assert first >= 0.02 and second >= 0.01 and first + second <= clock.wall_s
+
+
+def test_repeat_times_each_call_after_the_warmup():
+    calls = []
+    times = repeat(lambda: calls.append(time.sleep(0.01)), 3, warmup=2)
+    assert len(calls) == 5 and len(times) == 3 and all(t >= 0.01 for t in times)
+    assert median_seconds(lambda: time.sleep(0.01), 3) >= 0.01
+    sleeps = iter([0.05, 0.01, 0.03])
+    assert 0.01 <= fastest(lambda: time.sleep(next(sleeps)), 3).wall_s < 0.03
+
+
+def test_resident_memory_grows_with_touched_memory_and_the_peak_keeps_it():
+    before = rss_mib()
+    block = np.ones(64 * 2**20, np.uint8)  # 64 MiB, every page written
+    during = rss_mib()
+    assert during - before > 48 and rss_mib(peak=True) >= during
+    del block
