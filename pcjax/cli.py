@@ -152,8 +152,8 @@ def add_field_options(parser: argparse.ArgumentParser, cls, *, show_defaults: bo
     for f in dataclasses.fields(cls):
         default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
         shown = show_defaults and f.type is not bool and default not in (None, [], dataclasses.MISSING)
-        options = {"help": f.metadata["help"] + (f" (default {default})" if shown else ""), "default": None}
-        options["dest"] = f.name
+        help = f.metadata["help"] + (f" (default {default})" if shown else "")
+        options = {"help": help, "default": None, "dest": f.name}
         if f.metadata["choices"]:
             options["choices"] = f.metadata["choices"]
         if default is dataclasses.MISSING:
@@ -162,7 +162,7 @@ def add_field_options(parser: argparse.ArgumentParser, cls, *, show_defaults: bo
             options["action"] = argparse.BooleanOptionalAction
         else:
             options["type"] = _value_type(f.type)
-            options.update({key: f.metadata[key] for key in ("nargs", "metavar") if f.metadata.get(key)})
+            options.update({key: f.metadata[key] for key in ("nargs", "metavar") if f.metadata[key]})
         parser.add_argument(flag_of(f), **options)
 
 
