@@ -1,4 +1,5 @@
-"""Test session setup: two simulated CPU devices so pmap tests can run on one host, and Hypothesis profiles.
+"""Test session setup: two simulated CPU devices so pmap tests can run on one host, Hypothesis profiles, and the
+fixtures that several test files share.
 
 Profiles (HYPOTHESIS_PROFILE, else "ci" when CI is set, else "default"):
 - ci: derandomized (the same examples on every clone and every run), no example database; `make test` uses it.
@@ -7,6 +8,7 @@ Profiles (HYPOTHESIS_PROFILE, else "ci" when CI is set, else "default"):
 
 import os
 
+import pytest
 from hypothesis import settings
 
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
@@ -15,3 +17,22 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 settings.register_profile("ci", derandomize=True, database=None, print_blob=True, deadline=None)
 settings.register_profile("explore", derandomize=False, max_examples=2000, print_blob=True, deadline=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE") or ("ci" if os.environ.get("CI") else "default"))
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    """(path, params, state) of a random ResNet-18 with random batch-norm statistics, saved with image_size 32 (the
+    tests of pcjax.mcap; tests/test_evaluate.py has its own `weights`)."""
+    import jax
+    import numpy as np
+
+    from pcjax import evaluation, model
+
+    params, state = model.init(jax.random.key(3), "resnet18")
+    rng = np.random.default_rng(0)
+    state = jax.tree.map(lambda x: np.abs(rng.normal(1.0, 0.3, np.shape(x))).astype(np.asarray(x).dtype), state)
+    path = tmp_path_factory.mktemp("weights") / "tiny.safetensors"
+    model.save(path, params, state, metadata={"image_size": "32", "source": "random"})
+    params, state, info = evaluation.load_weights(str(path))
+    assert info["image_size"] == 32
+    return str(path), params, state

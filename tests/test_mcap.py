@@ -5,110 +5,42 @@ import base64
 import json
 
 import cv2
-import jax
 import numpy as np
 import pytest
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
-from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
 from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
 from mcap.reader import make_reader
 from mcap.records import Message
 from mcap.writer import Writer
-from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
 from mcap_protobuf.schema import register_schema
 from mcap_ros2.writer import Writer as Ros2Writer
 from scipy.spatial.transform import Rotation
 
-from pcjax import evaluation, inference, model
+from pcjax import inference
 from pcjax import mcap as pcjax_mcap
 from pcjax.geometry import euler_to_matrix
 from pcjax.mcap.__main__ import main as mcap_main
+from tests.support.mcap_recordings import (
+    ANGLES,
+    BOXES_TOPIC,
+    IMAGE_TOPIC,
+    ROS_COMPRESSED,
+    ROS_HEADER,
+    foxglove_image,
+    image_messages,
+    known_image,
+    optical_rotation_scipy,
+    png,
+    read_output,
+    ros_header,
+    run,
+    stamp,
+    write_foxglove_protobuf,
+)
 
-T0 = 1_700_000_000 * 10**9  # ns
-FRAME_NS = 100_000_000  # 10 frames/s
-IMAGE_TOPIC = "/camera/image"
-BOXES_TOPIC = "/detections"
-ANGLES = ("azimuth", "elevation", "inplane_rotation")
-
-ROS_HEADER = """
-================================================================================
-MSG: std_msgs/Header
-builtin_interfaces/Time stamp
-string frame_id
-"""
 ROS_IMAGE = "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\nuint8 is_bigendian\nuint32 step\n"
 ROS_IMAGE += "uint8[] data\n"
-ROS_COMPRESSED = "std_msgs/Header header\nstring format\nuint8[] data\n"
-
-
-@pytest.fixture(scope="module")
-def weights(tmp_path_factory):
-    """(path, params, state) of a random ResNet-18 with random batch-norm statistics, saved with image_size 32."""
-    params, state = model.init(jax.random.key(3), "resnet18")
-    rng = np.random.default_rng(0)
-    state = jax.tree.map(lambda x: np.abs(rng.normal(1.0, 0.3, np.shape(x))).astype(np.asarray(x).dtype), state)
-    path = tmp_path_factory.mktemp("weights") / "tiny.safetensors"
-    model.save(path, params, state, metadata={"image_size": "32", "source": "random"})
-    params, state, info = evaluation.load_weights(str(path))
-    assert info["image_size"] == 32
-    return str(path), params, state
-
-
-def known_image(k: int, height: int = 48, width: int = 64) -> np.ndarray:
-    """(H, W, 3) uint8 RGB, different for every k: a colour gradient and a bright rectangle."""
-    y, x = np.mgrid[:height, :width]
-    image = np.stack([(x * 4 + 20 * k) % 256, (y * 5) % 256, (x + y + 40 * k) % 256], -1).astype(np.uint8)
-    image[5 + k % 7 : 25 + k % 7, 10 : 30 + 2 * k % 20] = (250, 250, 40)
-    return image
-
-
-def png(image_rgb) -> bytes:
-    ok, data = cv2.imencode(".png", cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR))
-    assert ok
-    return data.tobytes()
-
-
-def stamp(k: int) -> int:
-    return T0 + k * FRAME_NS
-
-
-def foxglove_image(k: int, image=None) -> CompressedImage:
-    message = CompressedImage(frame_id="camera", data=png(known_image(k) if image is None else image), format="png")
-    message.timestamp.FromNanoseconds(stamp(k))
-    return message
-
-
-def image_messages(frames: int) -> list:
-    """(log time, "image", foxglove.CompressedImage protobuf bytes) of PNG frames at 10 frames/s."""
-    return [(stamp(k), "image", foxglove_image(k).SerializeToString()) for k in range(frames)]
-
-
-def boxes_channel(writer, kind: str):
-    """Channel id of BOXES_TOPIC: JSON detections, or foxglove.ImageAnnotations in protobuf or JSON."""
-    if kind == "detections":
-        schema = writer.register_schema(
-            "pcjax.Detections", "jsonschema", json.dumps(pcjax_mcap.DETECTIONS_SCHEMA).encode()
-        )
-        return writer.register_channel(BOXES_TOPIC, "json", schema)
-    if kind == "annotations-json":
-        schema = writer.register_schema("foxglove.ImageAnnotations", "jsonschema", b'{"type": "object"}')
-        return writer.register_channel(BOXES_TOPIC, "json", schema)
-    return writer.register_channel(BOXES_TOPIC, "protobuf", register_schema(writer, ImageAnnotations))
-
-
-def write_foxglove_protobuf(path, messages, boxes_kind=None, **writer_options):
-    """messages: (log time, "image" or "boxes", data), written in log-time order; images on IMAGE_TOPIC as
-    foxglove.CompressedImage (protobuf, publish time 1 µs before the log time), boxes as boxes_kind."""
-    with open(path, "wb") as f:
-        writer = Writer(f, **writer_options)
-        writer.start()
-        channels = {"image": writer.register_channel(IMAGE_TOPIC, "protobuf", register_schema(writer, CompressedImage))}
-        if boxes_kind is not None:
-            channels["boxes"] = boxes_channel(writer, boxes_kind)
-        for t, what, data in sorted(messages, key=lambda m: m[0]):
-            writer.add_message(channels[what], log_time=t, publish_time=t - 1000, data=data)
-        writer.finish()
 
 
 def write_foxglove_json(path, frames: int):
@@ -123,11 +55,6 @@ def write_foxglove_json(path, frames: int):
                        "data": base64.b64encode(png(known_image(k))).decode()}  # fmt: skip
             writer.add_message(channel, log_time=t, publish_time=t - 1000, data=json.dumps(message).encode())
         writer.finish()
-
-
-def ros_header(k: int) -> dict:
-    t = stamp(k)
-    return {"stamp": {"sec": t // 10**9, "nanosec": t % 10**9}, "frame_id": "camera"}
 
 
 def raw_ros_image(k: int, encoding: str) -> dict:
@@ -159,42 +86,6 @@ def write_ros2(path, frames: int, kind: str):
 
 def expected_image(k: int, kind: str) -> np.ndarray:
     return known_image(k)[..., :1].repeat(3, -1) if kind == "mono8" else known_image(k)
-
-
-OFFICIAL_PROTOBUF = {m.DESCRIPTOR.full_name: m for m in (CompressedImage, ImageAnnotations, FrameTransforms)}
-
-
-def read_output(path):
-    """(messages {topic: [(schema name, message, decoded)]}, metadata {name: dict}, summary) via the official
-    readers."""
-    with open(path, "rb") as f:
-        reader = make_reader(f, decoder_factories=[ProtobufDecoderFactory()])
-        summary = reader.get_summary()
-        messages = {}
-        for schema, channel, message in reader.iter_messages(log_time_order=True):
-            if channel.message_encoding == "json":
-                decoded = json.loads(message.data)
-            else:  # the official Foxglove classes: a message that does not fit its schema fails here
-                assert channel.message_encoding == "protobuf" and schema.encoding == "protobuf"
-                decoded = OFFICIAL_PROTOBUF[schema.name].FromString(message.data)
-            messages.setdefault(channel.topic, []).append((schema.name, message, decoded))
-        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
-    return messages, metadata, summary
-
-
-def run(weights, source, out, **kwargs):
-    path, params, state = weights
-    kwargs.setdefault("image_topics", [IMAGE_TOPIC])
-    return pcjax_mcap.annotate_recording(params, state, str(source), str(out), image_size=32, batch_size=4, **kwargs)
-
-
-def optical_rotation_scipy(angles_deg) -> np.ndarray:
-    """(3, 3) rotation of an object in the camera's optical frame, built with scipy alone: a half turn about x (the
-    viewer frame, y up and z towards the viewer, to the optical one, y down and z forward) after
-    R = Rz(i)·Rx(e − 90°)·Rz(−a) (scipy's intrinsic "ZXZ" composes left to right)."""
-    a, e, i = angles_deg
-    viewer = Rotation.from_euler("ZXZ", [i, e - 90, -a], degrees=True)
-    return (Rotation.from_euler("x", 180, degrees=True) * viewer).as_matrix()
 
 
 def assert_angles_of(weights, viewpoints, image, boxes=None):

@@ -6,23 +6,23 @@ import json
 
 import numpy as np
 import pytest
-from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
-from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
-from mcap.writer import Writer
-from mcap_protobuf.schema import register_schema
 from mcap_ros2.writer import Writer as Ros2Writer
 from scipy.spatial.transform import Rotation
 
 from pcjax import mcap as pcjax_mcap
 from pcjax.drawing import AXIS_COLOURS
-from tests.test_mcap import (
+from tests.support.mcap_recordings import (
+    ANGLES,
     BOXES_TOPIC,
+    CALIBRATION_TOPIC,
+    FOXGLOVE_BOXES,
     IMAGE_TOPIC,
     ROS_COMPRESSED,
     ROS_HEADER,
+    K,
     boxes_channel,
-    foxglove_image,
+    detections,
     known_image,
     optical_rotation_scipy,
     png,
@@ -30,14 +30,10 @@ from tests.test_mcap import (
     ros_header,
     run,
     stamp,
-    weights,  # noqa: F401 (fixture)
+    write_foxglove,
 )
 
-ANGLES = ("azimuth", "elevation", "inplane_rotation")
-CALIBRATION_TOPIC = "/camera/calibration"
-K = [[80.0, 0.0, 31.5], [0.0, 75.0, 23.5], [0.0, 0.0, 1.0]]  # for the 64x48 frames of known_image
 DEPTH_M = 2.5
-BOXES = [[[2, 3, 28, 37], [20, 10, 40, 35]], [[10, 8, 30, 30]], [[0, 0, 64, 48]]]  # x, y, w, h per frame
 
 ROS_CAMERA_INFO = (
     """std_msgs/Header header
@@ -61,38 +57,6 @@ bool do_rectify
 """
     + ROS_HEADER
 )
-
-
-def detections(k: int) -> bytes:
-    t = stamp(k)
-    return json.dumps({
-        "timestamp": {"sec": t // 10**9, "nsec": t % 10**9},
-        "detections": [{"bbox": b, "score": 0.5 + 0.25 * j, "label": f"thing{j}"} for j, b in enumerate(BOXES[k])],
-    }).encode()  # fmt: skip
-
-
-def calibration_protobuf(t: int) -> bytes:
-    message = CameraCalibration(frame_id="camera", width=64, height=48, distortion_model="plumb_bob")
-    message.timestamp.FromNanoseconds(t)
-    message.K.extend(np.ravel(K).tolist())
-    return message.SerializeToString()
-
-
-def write_foxglove(path, calibration_at=None):
-    """Three PNG frames with detections; one foxglove.CameraCalibration logged (and stamped) at calibration_at."""
-    with open(path, "wb") as f:
-        writer = Writer(f)
-        writer.start()
-        images = writer.register_channel(IMAGE_TOPIC, "protobuf", register_schema(writer, CompressedImage))
-        boxes = boxes_channel(writer, "detections")
-        calibration = writer.register_channel(CALIBRATION_TOPIC, "protobuf", register_schema(writer, CameraCalibration))
-        messages = [(stamp(k), images, foxglove_image(k).SerializeToString()) for k in range(3)]
-        messages += [(stamp(k) + 5_000_000, boxes, detections(k)) for k in range(3)]
-        if calibration_at is not None:
-            messages.append((calibration_at, calibration, calibration_protobuf(calibration_at)))
-        for t, channel, data in sorted(messages, key=lambda m: m[0]):
-            writer.add_message(channel, log_time=t, publish_time=t, data=data)
-        writer.finish()
 
 
 def write_ros2(path, calibration_at):
@@ -126,7 +90,7 @@ def colour_axis(colour) -> int:
     return int(np.argmin([np.abs(rgb - np.array(c)).sum() for c in AXIS_COLOURS]))
 
 
-def test_image_annotations_overlay_the_source_frames(weights, tmp_path):  # noqa: F811
+def test_image_annotations_overlay_the_source_frames(weights, tmp_path):
     source, out = tmp_path / "in.mcap", tmp_path / "out.mcap"
     write_foxglove(source)
     report = run(weights, source, out, boxes_topic=BOXES_TOPIC)
@@ -141,8 +105,12 @@ def test_image_annotations_overlay_the_source_frames(weights, tmp_path):  # noqa
     viewpoints = messages[pcjax_mcap.VIEWPOINTS_TOPIC]
     for k, ((_, message, found), (_, _, decoded)) in enumerate(zip(annotations, viewpoints, strict=True)):
         assert message.log_time == stamp(k) and found.timestamp.ToNanoseconds() == stamp(k)
-        assert len(found.points) == 2 * len(BOXES[k]) and len(found.texts) == len(BOXES[k]) and not found.circles
-        for j, ((x, y, w, h), item) in enumerate(zip(BOXES[k], decoded["objects"], strict=True)):
+        assert (
+            len(found.points) == 2 * len(FOXGLOVE_BOXES[k])
+            and len(found.texts) == len(FOXGLOVE_BOXES[k])
+            and not found.circles
+        )
+        for j, ((x, y, w, h), item) in enumerate(zip(FOXGLOVE_BOXES[k], decoded["objects"], strict=True)):
             outline, axes, text = found.points[2 * j], found.points[2 * j + 1], found.texts[j]
             assert all(a.timestamp.ToNanoseconds() == stamp(k) for a in (outline, axes, text))
             assert outline.type == PointsAnnotation.LINE_LOOP
@@ -163,7 +131,7 @@ def test_image_annotations_overlay_the_source_frames(weights, tmp_path):  # noqa
 
 
 @pytest.mark.parametrize("kind", ["foxglove", "ros2"])
-def test_frame_transforms_put_each_object_on_its_box_ray(weights, tmp_path, kind):  # noqa: F811
+def test_frame_transforms_put_each_object_on_its_box_ray(weights, tmp_path, kind):
     source, out = tmp_path / "in.mcap", tmp_path / "out.mcap"
     # logged after frame 0, with frame 1's stamp: frame 0 has no calibration, 1 matches it exactly, 2 follows it
     (write_foxglove if kind == "foxglove" else write_ros2)(source, calibration_at=stamp(1))
@@ -178,8 +146,10 @@ def test_frame_transforms_put_each_object_on_its_box_ray(weights, tmp_path, kind
         assert schema == "foxglove.FrameTransforms"
         k = (message.log_time - stamp(0)) // (stamp(1) - stamp(0))
         objects = viewpoints[message.log_time]["objects"]
-        assert len(found.transforms) == len(BOXES[k]) == len(objects)
-        for j, (transform, item, (x, y, w, h)) in enumerate(zip(found.transforms, objects, BOXES[k], strict=True)):
+        assert len(found.transforms) == len(FOXGLOVE_BOXES[k]) == len(objects)
+        for j, (transform, item, (x, y, w, h)) in enumerate(
+            zip(found.transforms, objects, FOXGLOVE_BOXES[k], strict=True)
+        ):
             assert transform.timestamp.ToNanoseconds() == stamp(k)
             assert (transform.parent_frame_id, transform.child_frame_id) == ("camera", f"camera/pcjax_object_{j}")
             t = np.array([transform.translation.x, transform.translation.y, transform.translation.z])

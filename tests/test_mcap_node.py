@@ -10,13 +10,13 @@ import subprocess
 import pytest
 
 from pcjax.mcap.__main__ import main as mcap_main
-from tests.test_mcap import (
+from tests.support.mcap_recordings import (
     BOXES_TOPIC,
+    CALIBRATION_TOPIC,
     IMAGE_TOPIC,
     stamp,
-    weights,  # noqa: F401 (fixture)
+    write_foxglove,
 )
-from tests.test_mcap_foxglove import CALIBRATION_TOPIC, write_foxglove
 
 NODE_FOLDER = os.path.join(os.path.dirname(os.path.abspath(__file__)), "node")
 
@@ -33,7 +33,7 @@ def node_or_skip() -> str:
     pytest.skip(missing)
 
 
-def test_foxglove_client_libraries_read_and_validate_the_output(weights, tmp_path):  # noqa: F811
+def test_foxglove_client_libraries_read_and_validate_the_output(weights, tmp_path):
     node = node_or_skip()
     source, out = tmp_path / "in.mcap", tmp_path / "out.mcap"
     write_foxglove(source, calibration_at=stamp(0) - 1_000_000)

@@ -15,13 +15,12 @@ from mcap_protobuf.schema import register_schema
 from pcjax import mcap as pcjax_mcap
 from pcjax.mcap import run as mcap_run
 from pcjax.mcap.__main__ import main as mcap_main
-from tests.test_mcap import (
+from tests.support.mcap_recordings import (
     IMAGE_TOPIC,
     foxglove_image,
     image_messages,
     read_output,
     stamp,
-    weights,  # noqa: F401 (fixture)
     write_foxglove_protobuf,
 )
 
@@ -35,7 +34,7 @@ def args_for(weights_path, source, out, *more):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
-def test_a_signal_finishes_the_output_with_the_frames_so_far(weights, tmp_path, signum):  # noqa: F811
+def test_a_signal_finishes_the_output_with_the_frames_so_far(weights, tmp_path, signum):
     frames = 3000
     source, out = tmp_path / "in.mcap", tmp_path / "out" / "out.mcap"
     write_foxglove_protobuf(source, image_messages(frames))
@@ -80,7 +79,7 @@ def write_undecodable(path, frames: int):
 
 
 @pytest.mark.parametrize("case", ["undecodable", "empty topic"])
-def test_no_frame_means_exit_1_and_no_output(weights, tmp_path, capsys, case):  # noqa: F811
+def test_no_frame_means_exit_1_and_no_output(weights, tmp_path, capsys, case):
     source, out = tmp_path / "in.mcap", tmp_path / "out.mcap"
     if case == "undecodable":
         write_undecodable(source, 2)
@@ -94,7 +93,7 @@ def test_no_frame_means_exit_1_and_no_output(weights, tmp_path, capsys, case):  
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in.mcap"]
 
 
-def test_a_failure_part_way_keeps_the_frames_before_it_and_records_exit_1(weights, tmp_path, capsys, monkeypatch):  # noqa: F811
+def test_a_failure_part_way_keeps_the_frames_before_it_and_records_exit_1(weights, tmp_path, capsys, monkeypatch):
     source, out = tmp_path / "in.mcap", tmp_path / "out.mcap"
     write_foxglove_protobuf(source, image_messages(10))
     calls, predict = [], mcap_run.predict_crops
@@ -156,7 +155,7 @@ def test_numbers_out_of_range_are_usage_errors_in_one_line(tmp_path, capsys, opt
     "settings",
     [{"max_skew_ms": float("inf")}, {"max_skew_ms": float("nan")}, {"batch_size": 0}, {"depth_m": 1.0}],
 )
-def test_the_library_refuses_the_same_numbers(weights, tmp_path, settings):  # noqa: F811
+def test_the_library_refuses_the_same_numbers(weights, tmp_path, settings):
     _, params, state = weights
     with pytest.raises(ValueError, match="must be|go together"):
         pcjax_mcap.annotate_recording(
@@ -179,7 +178,7 @@ def test_stop_signals_note_the_first_signal_and_raise_on_the_second():
     assert signal.getsignal(signal.SIGTERM) is before
 
 
-def test_a_stop_before_the_first_frame_leaves_no_output(weights, tmp_path):  # noqa: F811
+def test_a_stop_before_the_first_frame_leaves_no_output(weights, tmp_path):
     _, params, state = weights
     source, out = tmp_path / "in.mcap", tmp_path / "out.mcap"
     write_foxglove_protobuf(source, image_messages(3))
