@@ -23,7 +23,8 @@ lint: $(VENV)/.dev
 	$(VENV)/bin/ruff format --check .
 
 # derandomized Hypothesis: the same examples on every clone, every run
-# the oneDNN extension is built (or found unavailable) once, before the test workers start
+# the oneDNN extension is built (or found unavailable) once, before the test workers start; the test run ends with
+# the same status line and the number of tests skipped without it (tests/conftest.py)
 test: lint
 	$(PY) -c "from pcjax import onednn; print('oneDNN:', onednn.status()['version'] or onednn.status()['reason'])"
 	HYPOTHESIS_PROFILE=ci $(PYTEST)

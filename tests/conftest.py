@@ -36,3 +36,23 @@ def weights(tmp_path_factory):
     params, state, info = evaluation.load_weights(str(path))
     assert info["image_size"] == 32
     return str(path), params, state
+
+
+def pytest_terminal_summary(terminalreporter):
+    """One line on whether the oneDNN extension ran (shown under -q as well): its version, or why not and how many
+    tests that need it were skipped (their skip reason starts with conv_checks.ONEDNN_SKIP_PREFIX)."""
+    from pcjax import onednn
+    from tests.support.conv_checks import ONEDNN_SKIP_PREFIX
+
+    try:
+        status = onednn.status()
+    except onednn.OneDNNUnavailable as error:  # PCJAX_ONEDNN=1: the tests that needed it failed
+        terminalreporter.write_line(f"oneDNN: required but unavailable: {error}", red=True)
+        return
+    if status["enabled"]:
+        terminalreporter.write_line(f"oneDNN: {status['version']} ({status['library']})")
+        return
+    skipped = [r for r in terminalreporter.stats.get("skipped", []) if ONEDNN_SKIP_PREFIX in str(r.longrepr)]
+    terminalreporter.write_line(
+        f"oneDNN: not used ({status['reason']}); {len(skipped)} tests that need it skipped", yellow=bool(skipped)
+    )
