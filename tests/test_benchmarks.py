@@ -57,13 +57,36 @@ def test_machine_report_has_what_the_table_reads():
 
 
 @pytest.mark.slow
-def test_workloads_run_one_step_of_each_framework_at_a_tiny_size():
+def test_workloads_time_each_framework_on_the_same_weights_at_a_tiny_size():
+    """The torch models' weights become a pcjax tree of model.init's layout; the train and inference workloads of
+    both frameworks run under suite.alternate and give rows of finite, positive timings and pcjax / torch ratios."""
+    import jax
+    import numpy as np
+
     from benchmarks import workloads
+    from pcjax import model
 
     models = workloads.torch_models("resnet18")
-    step, _ = workloads.jax_train_step("resnet18", 32, 2, trees=workloads.jax_trees(*models))
-    step()
-    workloads.torch_train_step("resnet18", 32, 2, models=models)()
-    infer, _ = workloads.jax_inference("resnet18", 32, 2, trees=workloads.jax_trees(*models))
-    infer()
-    workloads.torch_inference("resnet18", 32, 2, mode="jit.freeze", models=models)()
+    trees = workloads.jax_trees(*models)
+    layout = jax.eval_shape(lambda key: model.init(key, "resnet18"), jax.random.key(0))
+    shapes = lambda tree: jax.tree.map(lambda x: (np.shape(x), np.dtype(x.dtype)), tree)
+    assert shapes(trees) == shapes(layout)
+
+    figures = {"train": {}, "inference": {}}
+    figures["train"]["pcjax"], train_first_s = workloads.jax_train_step("resnet18", 32, 2, trees=trees)
+    figures["train"]["torch eager"] = workloads.torch_train_step("resnet18", 32, 2, models=models)
+    figures["inference"]["pcjax"], inference_first_s = workloads.jax_inference("resnet18", 32, 2, trees=trees)
+    frozen = workloads.torch_inference("resnet18", 32, 2, mode="jit.freeze", models=models)
+    figures["inference"]["torch jit.freeze"] = frozen
+    assert all(np.isfinite(s) and s > 0 for s in (train_first_s, inference_first_s))
+    for runs in figures.values():
+        times = suite.alternate(runs, reps=2)
+        reference = next(name for name in runs if name.startswith("torch"))
+        rows = {r["name"]: r for r in suite.pcjax_ratios(suite.summarise(times, 2, reference, "img/s"), times)}
+        assert set(rows) == set(runs)
+        for name, row in rows.items():
+            assert len(row["times_s"]) == 2 and all(np.isfinite(t) and t > 0 for t in row["times_s"])
+            assert row["min_s"] <= row["median_s"] <= row["max_s"] and row["throughput"] == 2 / row["median_s"]
+            ratios = ("ratio", "ratio_min", "ratio_max") if name == "pcjax" else ("pcjax_ratio", "pcjax_ratio_min")
+            assert all(np.isfinite(row[k]) and row[k] > 0 for k in ratios)
+        assert rows["pcjax"]["ratio"] == pytest.approx(rows[reference]["pcjax_ratio"])  # one pairing, two views
