@@ -50,7 +50,14 @@ def test_public_api_runs_with_the_documented_shapes_and_units(tmp_path):
     pcjax.model.save(tmp_path / "w.safetensors", params, state)
     loaded, _ = pcjax.model.load(tmp_path / "w.safetensors")
     np.testing.assert_array_equal(np.asarray(pcjax.model.predict(loaded, state, crops)), predicted)
-    assert callable(pcjax.resnet.init) and callable(pcjax.head.apply)  # the pieces model composes
+    # model composes the pieces: resnet's encoder, then head on its (N, feature_dim) features
+    encoder_params, _ = pcjax.resnet.init(key, "resnet18")
+    assert jax.tree.structure(encoder_params) == jax.tree.structure(params["encoder"])
+    feats, _ = pcjax.resnet.apply(params["encoder"], state["encoder"], crops, train=False)
+    assert feats.shape == (2, pcjax.resnet.feature_dim("resnet18"))
+    pieces, _ = pcjax.head.apply(params["head"], state["head"], feats, train=False)
+    for name, value in outputs.items():
+        np.testing.assert_allclose(np.asarray(pieces[name]), np.asarray(value), rtol=1e-5, atol=1e-5)
 
 
 def test_pcjax_works_without_torch():
