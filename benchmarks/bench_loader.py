@@ -85,7 +85,7 @@ def run_threads(table, root, args, workers):
     """(wall seconds, CPU seconds of all threads) to produce the epoch's batches with the loader's thread pool."""
     with Timer() as timer:
         for _ in loader.train_batches(
-            table, root, batch_size=args.batch, seed=SEED, epoch=EPOCH, image_size=args.size, workers=workers
+            table, root, bs=args.batch, seed=SEED, epoch=EPOCH, image_size=args.size, workers=workers
         ):
             pass
     return timer.wall_s, timer.cpu_s

@@ -94,9 +94,10 @@ def rotate_angles(angles_deg, phi_deg):
 POSE_VIEWS = ("original", "flipped", "rotated")  # the pose-variant training views, in the reference's order
 
 
-def pose_views(*, flip: bool, rotate: bool) -> tuple:
-    """The training views the angle loss sees, in the order of POSE_VIEWS: original, flipped?, rotated?."""
-    return tuple(v for v in POSE_VIEWS if v == "original" or (v == "flipped" and flip) or (v == "rotated" and rotate))
+def pose_views(*, flip: bool, rot: float) -> tuple:
+    """The training views the angle loss sees, in the order of POSE_VIEWS: original, flipped (if flip), rotated (if
+    the rotation `rot`, degrees, is not 0)."""
+    return tuple(v for v in POSE_VIEWS if v == "original" or (v == "flipped" and flip) or (v == "rotated" and rot))
 
 
 def bin_confidences(outputs):

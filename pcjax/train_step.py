@@ -22,7 +22,7 @@ import optax
 from pcjax import model
 from pcjax.geometry import euler_to_matrix, rotation_error_deg
 from pcjax.losses import angle_loss, pose_nce
-from pcjax.pose import decode_bins, pose_views
+from pcjax.pose import POSE_VIEWS, decode_bins
 
 AXIS = "batch"
 # "f64" is for numerical checks against a float64 reference (needs jax_enable_x64; the losses stay float32)
@@ -267,17 +267,16 @@ def unreplicate(tree):
     return jax.tree.map(lambda x: np.asarray(x.addressable_data(0))[0], tree)
 
 
-def device_batch(batch: dict, num_devices: int, *, flip: bool = True, rotate: bool = True) -> dict:
+def device_batch(batch: dict, num_devices: int) -> dict:
     """Loader batch -> step batch with a leading device axis.
 
-    batch: "original", "flipped", "rotated", "positive" (b, S, S, 3) and "angles_original/flipped/rotated" (b, 3).
-    Views in the order of pcjax.pose.pose_views, as the reference concatenates them.
+    batch: "original", "positive" and the loader's other pose views ("flipped", "rotated") (b, S, S, 3), with their
+    "angles_<view>" (b, 3); b a multiple of num_devices (pcjax.data.loader.local_batch checks it). The pose views
+    are the batch's, in the order of pcjax.pose.POSE_VIEWS, as the reference concatenates them.
     Returns "views" (D, V, b/D, S, S, 3), "angles" (D, V, b/D, 3), "positive" (D, b/D, S, S, 3).
     """
-    names = pose_views(flip=flip, rotate=rotate)
+    names = [name for name in POSE_VIEWS if name in batch]
     b = batch["original"].shape[0]
-    if b % num_devices:
-        raise ValueError(f"batch of {b} samples does not split evenly over {num_devices} devices")
 
     def split(x):
         x = np.asarray(x, np.float32)

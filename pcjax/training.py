@@ -321,10 +321,7 @@ def setup(
     logged, not refused) must be the run's. Returns (Setup, State at the starting step)."""
     process_index, process_count = jax.process_index(), jax.process_count()
     devices = jax.local_devices()
-    if config.bs % process_count or (config.bs // process_count) % len(devices):
-        raise ValueError(
-            f"--bs {config.bs} must split evenly over {process_count} processes x {len(devices)} local devices"
-        )
+    loader.local_batch(config.bs, process_count, len(devices))
     entry, table_path, root, train_rows, val_groups, val_rows, order, left_out = _read_rows(config, log)
     data = data_fingerprint(train_rows, val_rows, root)
     paper = evaluation.read_paper_tables() if config.eval else {}
@@ -584,12 +581,12 @@ def train_epoch(run: Setup, state: State) -> tuple:
     batches = loader.train_batches(
         run.train_rows,
         run.root,
-        batch_size=config.bs,
+        bs=config.bs,
         seed=config.seed,
         epoch=epoch,
         image_size=config.image_size,
         flip=config.flip,
-        rot_deg=config.rot,
+        rot=config.rot,
         start_step=state.step - epoch * run.per_epoch,
         workers=config.workers,
         process_index=run.process_index,
@@ -600,7 +597,7 @@ def train_epoch(run: Setup, state: State) -> tuple:
     try:
         with batches, run.stop.deferring():
             for batch in batches:
-                device_batch = ts.device_batch(batch, len(run.devices), flip=config.flip, rotate=bool(config.rot))
+                device_batch = ts.device_batch(batch, len(run.devices))
                 *replicated, metrics = run.p_step(*state.replicated, device_batch)
                 state = dataclasses.replace(state, step=state.step + 1, replicated=tuple(replicated))
                 dispatched = Dispatched(state.step, metrics, _finite_check()(state.replicated[:2]))

@@ -72,7 +72,7 @@ def assert_batches_equal(got, expected):
 
 def train(dataset, **kwargs):
     table, root = dataset
-    options = {"batch_size": 4, "seed": 7, "epoch": 1, "image_size": SIZE, "workers": 2}
+    options = {"bs": 4, "seed": 7, "epoch": 1, "image_size": SIZE, "workers": 2}
     options.update(kwargs)
     return loader.train_batches(table, root, **options)
 
@@ -105,7 +105,7 @@ def test_views_are_distinct_augmentations(dataset):
 
 
 def test_options_drop_views(dataset):
-    batch = next(iter(train(dataset, flip=False, rot_deg=0.0)))
+    batch = next(iter(train(dataset, flip=False, rot=0.0)))
     assert set(batch) == {"original", "positive", "angles_original", "index"}
 
 
@@ -132,8 +132,8 @@ def test_resume_equals_tail_of_epoch_and_skips_decoding(dataset, monkeypatch):
 
 
 def test_two_process_shards_make_the_one_process_batch(dataset):
-    whole = collect(train(dataset, batch_size=4))
-    shards = [collect(train(dataset, batch_size=4, process_index=p, process_count=2)) for p in (0, 1)]
+    whole = collect(train(dataset, bs=4))
+    shards = [collect(train(dataset, bs=4, process_index=p, process_count=2)) for p in (0, 1)]
     for step, batch in enumerate(whole):
         parts = [shards[0][step], shards[1][step]]
         assert parts[0]["original"].shape[0] == 2
@@ -142,14 +142,14 @@ def test_two_process_shards_make_the_one_process_batch(dataset):
 
 
 def test_shard_arguments_are_checked(dataset):
-    with pytest.raises(ValueError, match="divisible"):
-        train(dataset, batch_size=3, process_count=2)
+    with pytest.raises(ValueError, match="--bs 3 must split evenly over 2 processes"):
+        train(dataset, bs=3, process_count=2)
     with pytest.raises(ValueError, match="process_index"):
         train(dataset, process_index=2, process_count=2)
     with pytest.raises(ValueError, match="start_step"):
         train(dataset, start_step=4)
     with pytest.raises(ValueError, match="fewer than one batch"):
-        train(dataset, batch_size=16)
+        train(dataset, bs=16)
 
 
 def test_labels_follow_the_pose_rules(dataset):
@@ -203,7 +203,7 @@ def test_bad_image_error_names_the_path(tmp_path):
     missing = os.path.join(str(tmp_path), table["im_path"][3])
     os.remove(missing)
     with pytest.raises(loader.BadImageError, match="im003.jpg") as info:
-        collect(loader.train_batches(table, str(tmp_path), batch_size=8, seed=0, epoch=0, image_size=SIZE))
+        collect(loader.train_batches(table, str(tmp_path), bs=8, seed=0, epoch=0, image_size=SIZE))
     assert info.value.path == missing
     corrupt = os.path.join(str(tmp_path), table["im_path"][5])
     with open(corrupt, "wb") as handle:
@@ -224,7 +224,7 @@ def test_skip_bad_replaces_deterministically_and_counts(tmp_path):
 
     def run(workers):
         batches = loader.train_batches(
-            table, str(tmp_path), batch_size=4, seed=3, epoch=0, image_size=SIZE, workers=workers, skip_bad=True
+            table, str(tmp_path), bs=4, seed=3, epoch=0, image_size=SIZE, workers=workers, skip_bad=True
         )
         return collect(batches), batches.stats
 
@@ -246,7 +246,7 @@ def test_prefetch_is_bounded(dataset, monkeypatch):
     calls = []
     original_load = loader.load_image
     monkeypatch.setattr(loader, "load_image", lambda path: calls.append(path) or original_load(path))
-    batches = train(dataset, batch_size=2, workers=2, prefetch=1)
+    batches = train(dataset, bs=2, workers=2, prefetch=1)
     next(batches)
     time.sleep(0.3)
     assert len(calls) <= 2 * 2  # the batch in hand and one prefetched

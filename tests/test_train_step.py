@@ -12,6 +12,7 @@ import torch
 
 from pcjax import model
 from pcjax import train_step as ts
+from pcjax.data import loader
 from reference.torch_models import random_head, random_resnet
 from reference.torch_recipe import torch_batch, torch_step, torch_trees
 
@@ -329,14 +330,19 @@ def test_device_batch_splits_each_view_per_device():
     names = ("original", "flipped", "rotated", "positive")
     batch = {n: rng.normal(size=(6, 4, 4, 3)).astype(np.float32) for n in names}
     batch.update({f"angles_{n}": rng.normal(size=(6, 3)).astype(np.float32) for n in names[:3]})
-    out = ts.device_batch(batch, 2, flip=False)
+    del batch["flipped"], batch["angles_flipped"]  # the loader's batch with flip off: the views are the batch's
+    out = ts.device_batch(batch, 2)
     assert out["views"].shape == (2, 2, 3, 4, 4, 3)
     np.testing.assert_array_equal(out["views"][1, 0], batch["original"][3:])
     np.testing.assert_array_equal(out["views"][1, 1], batch["rotated"][3:])
     np.testing.assert_array_equal(out["angles"][0, 1], batch["angles_rotated"][:3])
     np.testing.assert_array_equal(out["positive"][1], batch["positive"][3:])
-    with pytest.raises(ValueError, match="does not split evenly"):
-        ts.device_batch(batch, 4)
+
+
+def test_the_batch_size_split_is_checked_once_naming_the_flag():
+    assert loader.local_batch(12, 2, 3) == 6
+    with pytest.raises(ValueError, match=r"^--bs 6 must split evenly over 1 processes x 4 local devices$"):
+        loader.local_batch(6, 1, 4)
 
 
 def test_replicate_roundtrip():

@@ -43,9 +43,17 @@ def load_image(path):
     return image
 
 
-def steps_per_epoch(num_rows: int, batch_size: int) -> int:
-    """Number of full batches in an epoch (the last incomplete batch is dropped)."""
-    return num_rows // batch_size
+def local_batch(bs: int, process_count: int = 1, local_devices: int = 1) -> int:
+    """Samples per process of a global batch of `bs`. ValueError naming --bs unless it splits evenly over
+    process_count processes of local_devices devices each (the one check of the batch size's split)."""
+    if bs % (process_count * local_devices):
+        raise ValueError(f"--bs {bs} must split evenly over {process_count} processes x {local_devices} local devices")
+    return bs // process_count
+
+
+def steps_per_epoch(num_rows: int, bs: int) -> int:
+    """Number of full batches of `bs` rows in an epoch (the last incomplete batch is dropped)."""
+    return num_rows // bs
 
 
 def epoch_permutation(num_rows: int, seed: int, epoch: int):
@@ -58,13 +66,14 @@ def sample_rng(seed: int, epoch: int, row: int, attempt: int = 0):
     return np.random.default_rng([seed, epoch, row, attempt, _SAMPLE_STREAM])
 
 
-def train_views(image, box, angles_deg, rng, *, image_size=224, flip=True, rot_deg=15.0, out=None):
+def train_views(image, box, angles_deg, rng, *, image_size=224, flip=True, rot=15.0, out=None):
     """The reference's training views of one object -> dict of (S, S, 3) float32 normalised images + labels.
 
     "original": box-jittered crop of the image, blurred first when both box sides exceed
     `augment.BLUR_MIN_BOX_SIDE` (with probability 0.5); "positive": an independent box-jittered crop of the unblurred
-    image; "flipped" (if flip) and "rotated" (if rot_deg) are made from the original's crop, rotated by ±rot_deg
-    (sign drawn with probability 1/2). Each view is resized-and-padded then gets its own `augment.appearance_jitter`.
+    image; "flipped" (if flip) and "rotated" (if rot, degrees, is not 0) are made from the original's crop, rotated
+    by ±rot (sign drawn with probability 1/2). Each view is resized-and-padded then gets its own
+    `augment.appearance_jitter`.
     Labels "angles_original", "angles_flipped", "angles_rotated": (3,) float64 degrees.
     out: optional dict of (S, S, 3) float32 arrays the views are written into (e.g. slots of a batch).
     """
@@ -81,8 +90,8 @@ def train_views(image, box, angles_deg, rng, *, image_size=224, flip=True, rot_d
         return augment.appearance_jitter(augment.resize_pad(view, image_size), rng, out=destination)
 
     views = {"positive": finish(positive, "positive")}
-    if rot_deg:
-        phi = rot_deg if rng.random() < 0.5 else -rot_deg
+    if rot:
+        phi = rot if rng.random() < 0.5 else -rot
         rotated, views["angles_rotated"] = augment.rotate(query, angles, phi)
         views["rotated"] = finish(rotated, "rotated")
     if flip:
@@ -153,12 +162,12 @@ def train_batches(
     table,
     data_root,
     *,
-    batch_size,
+    bs,
     seed,
     epoch,
     image_size=224,
     flip=True,
-    rot_deg=15.0,
+    rot=15.0,
     start_step=0,
     workers=2,
     prefetch=4,
@@ -168,30 +177,28 @@ def train_batches(
 ):
     """Training batches of epoch `epoch`, from step `start_step`, this process's shard -> BatchIterator of dicts.
 
-    Each global batch holds batch_size rows of the epoch permutation; process p gets its p-th slice of
-    b = batch_size // process_count samples. A batch: "original", "positive", "flipped" (if flip), "rotated"
-    (if rot_deg): (b, S, S, 3) float32 normalised; "angles_original", "angles_flipped", "angles_rotated": (b, 3)
-    float32 degrees, dataset convention; "index": (b,) int64 table rows. See `train_views`.
+    Each global batch holds bs rows of the epoch permutation; process p gets its p-th slice of
+    b = bs // process_count samples (`local_batch`). A batch: "original", "positive", "flipped" (if flip), "rotated"
+    (if rot, degrees, is not 0): (b, S, S, 3) float32 normalised; "angles_original", "angles_flipped",
+    "angles_rotated": (b, 3) float32 degrees, dataset convention; "index": (b,) int64 table rows. See `train_views`.
 
     A missing or undecodable image raises BadImageError naming it, unless skip_bad: then the sample is replaced
     by the next readable row of the table (with its own augmentation generator) and counted in `.stats`.
     """
     num_rows = tables.num_rows(table)
-    steps = steps_per_epoch(num_rows, batch_size)
-    if batch_size % process_count:
-        raise ValueError(f"batch_size {batch_size} is not divisible by process_count {process_count}")
+    steps = steps_per_epoch(num_rows, bs)
+    local = local_batch(bs, process_count)
     if not 0 <= process_index < process_count:
         raise ValueError(f"process_index {process_index} not in [0, {process_count})")
     if steps == 0:
-        raise ValueError(f"table has {num_rows} rows, fewer than one batch of {batch_size}")
+        raise ValueError(f"table has {num_rows} rows, fewer than one batch of {bs}")
     if not 0 <= start_step <= steps:
         raise ValueError(f"start_step {start_step} not in [0, {steps}]")
     paths = _image_paths(table, data_root)
     boxes = tables.boxes_of(table)
     angles = tables.angles_of(table)
     order = epoch_permutation(num_rows, seed, epoch)
-    local = batch_size // process_count
-    posed = pose_views(flip=flip, rotate=bool(rot_deg))
+    posed = pose_views(flip=flip, rot=rot)
     views = [*posed, "positive"]
     labels = [f"angles_{name}" for name in posed]
 
@@ -216,7 +223,7 @@ def train_batches(
                 if attempt == num_rows:
                     raise BadImageError(data_root, "no readable image in the table") from error
         rng = sample_rng(seed, epoch, row, attempt)
-        sample = train_views(image, boxes[used], angles[used], rng, image_size=image_size, flip=flip, rot_deg=rot_deg)
+        sample = train_views(image, boxes[used], angles[used], rng, image_size=image_size, flip=flip, rot=rot)
         for name in views + labels:
             arrays[name][j] = sample[name]
         arrays["index"][j] = used
@@ -224,7 +231,7 @@ def train_batches(
 
     def batch_rows():
         for step in range(start_step, steps):
-            first = step * batch_size + process_index * local
+            first = step * bs + process_index * local
             yield order[first : first + local]
 
     stats = {"skipped": 0, "bad_paths": []}
