@@ -133,7 +133,7 @@ def run(config, args, lock) -> int:
     """Train with a RunLog: the errors and signals of docs/failures.md become one logged line and an exit status."""
     import jax
 
-    from pcjax import onednn, training
+    from pcjax import training
     from pcjax.runlog import RunLog, format_duration
 
     try:
@@ -144,7 +144,8 @@ def run(config, args, lock) -> int:
     if lock is not None and lock.note:
         log.info(f"note: {lock.note}")
     started = time.perf_counter()
-    try:
+
+    def work() -> int:
         if args.recipe == "demo":
             novel = ": trained on its base classes, evaluated on them and on novel classes it never sees"
             log.info(
@@ -155,22 +156,9 @@ def run(config, args, lock) -> int:
         if args.recipe == "demo":
             log.info(f"demo finished in {format_duration(time.perf_counter() - started)}")
         return code
-    except training.NonFiniteLoss as error:
-        log.error(str(error))
-        log.record({"kind": "error", "message": str(error)})
-        return 3
-    except (ValueError, FileExistsError, OSError) as error:
-        log.error(str(error))
-        return 1
-    except onednn.OneDNNUnavailable as error:  # PCJAX_ONEDNN=1 where the extension cannot be built or loaded
-        log.error(f"{onednn.ENV_MODE}=1 requires oneDNN: {error}; {onednn.ENV_MODE}=auto uses XLA's convolutions")
-        return 1
-    except (training.Interrupted, KeyboardInterrupt) as stop:  # KeyboardInterrupt: before the handlers are in place
-        from pcjax import checkpoint
 
-        newest = checkpoint.latest(config.run_folder) or "none yet"
-        log.error(f"{str(stop) or 'SIGINT: stopped'}; newest checkpoint {newest}; continue with --resume")
-        return stop.exit_code if isinstance(stop, training.Interrupted) else 130
+    try:
+        return training.exit_status(work, log, config.run_folder)
     finally:
         log.close()
 

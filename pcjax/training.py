@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import multihost_utils
 
-from pcjax import checkpoint, datasets, evaluation, model, report
+from pcjax import checkpoint, datasets, evaluation, model, onednn, report
 from pcjax import train_step as ts
 from pcjax.cli import check_outputs_apart as apart
 from pcjax.config import TrainConfig, flag_of
@@ -769,6 +769,29 @@ def final_report(run: Setup, state: State, params, model_state) -> None:
     atomic_write_json(os.path.join(run.out, "eval.json"), result)
     report.bar_chart(os.path.join(run.out, "eval.png"), summaries, f"{config.dataset}: {config.arch}", reference)
     log.info(f"wrote {os.path.join(run.out, 'eval.json')} and eval.png")
+
+
+def exit_status(work, log: RunLog, run_folder: str) -> int:
+    """work() -> its exit status, with the failures of docs/failures.md turned into one logged line and a status:
+    3 a non-finite loss, gradient or parameter (also a metrics.jsonl record); 1 bad input (ValueError, OSError,
+    PCJAX_ONEDNN=1 where oneDNN cannot load); 130 / 143 SIGINT / SIGTERM, naming the newest checkpoint of
+    `run_folder` to --resume from."""
+    try:
+        return work()
+    except NonFiniteLoss as error:
+        log.error(str(error))
+        log.record({"kind": "error", "message": str(error)})
+        return 3
+    except (ValueError, OSError) as error:
+        log.error(str(error) or repr(error))
+        return 1
+    except onednn.OneDNNUnavailable as error:
+        log.error(f"{onednn.ENV_MODE}=1 requires oneDNN: {error}; {onednn.ENV_MODE}=auto uses XLA's convolutions")
+        return 1
+    except (Interrupted, KeyboardInterrupt) as stop:  # KeyboardInterrupt: before the handlers are in place
+        newest = checkpoint.latest(run_folder) or "none yet"
+        log.error(f"{str(stop) or 'SIGINT: stopped'}; newest checkpoint {newest}; continue with --resume")
+        return stop.exit_code if isinstance(stop, Interrupted) else 130
 
 
 def train(config: TrainConfig, log: RunLog, resume: bool = False, resume_anyway: bool = False) -> int:

@@ -22,36 +22,19 @@ import glob
 import os
 import sys
 
-from pcjax.cli import OneLineParser
-from pcjax.config import flag_of
+from pcjax import cli
 from pcjax.pretrain.config import DEFAULTS, PretrainConfig
-
-
-def _value_type(f):
-    """int / float / str for a field, from its annotation (`int | None` -> int)."""
-    text = f.type.__name__ if isinstance(f.type, type) else str(f.type)
-    return {"int": int, "float": float}.get(text.split(" | ")[0], str)
 
 
 def build_parser() -> argparse.ArgumentParser:
     """One option per PretrainConfig field (defaults left None: the dataclass fills them), plus run control."""
-    parser = OneLineParser(
+    parser = cli.OneLineParser(
         prog="python -m pcjax.pretrain",
         description=__doc__.split("\n\n")[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=__doc__,
     )
-    for f in dataclasses.fields(PretrainConfig):
-        default = getattr(DEFAULTS, f.name)
-        shown = "" if default is None else f" (default {default})"
-        options = {"help": f.metadata["help"] + shown, "default": None, "dest": f.name}
-        if f.metadata["choices"]:
-            options["choices"] = f.metadata["choices"]
-        if f.default is True or f.default is False:
-            options["action"] = argparse.BooleanOptionalAction
-        else:
-            options["type"] = _value_type(f)
-        parser.add_argument(flag_of(f), **options)
+    cli.add_field_options(parser, PretrainConfig, show_defaults=True)
     parser.add_argument("--resume", action="store_true", help="continue from the newest checkpoint under --out")
     parser.add_argument("--overwrite", action="store_true", help="start afresh in a non-empty --out, deleting the run")
     return parser
@@ -63,9 +46,8 @@ def parse_args(argv):
     args = parser.parse_args(argv)
     if args.resume and args.overwrite:
         parser.error("--resume and --overwrite are exclusive")
-    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(PretrainConfig)}
     try:
-        config = dataclasses.replace(DEFAULTS, **{k: v for k, v in given.items() if v is not None})
+        config = dataclasses.replace(DEFAULTS, **cli.given_fields(args, PretrainConfig))
     except ValueError as error:
         parser.error(str(error))
     if config.source is None:
@@ -101,20 +83,7 @@ def main(argv=None) -> int:
     from pcjax.pretrain.run import pretrain
 
     try:
-        return pretrain(config, log, resume=args.resume)
-    except training.NonFiniteLoss as error:
-        log.error(str(error))
-        log.record({"kind": "error", "message": str(error)})
-        return 3
-    except (ValueError, FileExistsError, OSError) as error:
-        log.error(str(error).splitlines()[0] if str(error) else repr(error))
-        return 1
-    except (training.Interrupted, KeyboardInterrupt) as stop:
-        from pcjax import checkpoint
-
-        newest = checkpoint.latest(config.run_folder) or "none yet"
-        log.error(f"{str(stop) or 'SIGINT: stopped'}; newest checkpoint {newest}; continue with --resume")
-        return stop.exit_code if isinstance(stop, training.Interrupted) else 130
+        return training.exit_status(lambda: pretrain(config, log, resume=args.resume), log, config.run_folder)
     finally:
         log.close()
 
