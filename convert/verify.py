@@ -3,8 +3,8 @@
 import numpy as np
 import torch
 
-from convert import torch_reference
 from pcjax import model as pc_model
+from reference import torch_functional
 
 
 def max_relative_difference(actual, expected) -> float:
@@ -27,11 +27,11 @@ def compare(params: dict, state: dict, torch_parts: dict, *, batch: int = 2, siz
     The head of both sides is fed the torch features, so its figure measures the head alone.
     """
     images = random_images(batch, size, seed)
-    torch_feats = torch_reference.resnet_features(torch_parts["encoder"], torch.from_numpy(images).permute(0, 3, 1, 2))
+    torch_feats = torch_functional.resnet_features(torch_parts["encoder"], torch.from_numpy(images).permute(0, 3, 1, 2))
     feats, _ = pc_model.features(params, state, images, train=False)
     result = {"features": max_relative_difference(feats, torch_feats.numpy())}
     if "head" in torch_parts and "head" in params:
-        expected = torch_reference.head_outputs(torch_parts["head"], torch_feats)
+        expected = torch_functional.head_outputs(torch_parts["head"], torch_feats)
         outputs, _ = pc_model.head_apply(params, state, torch_feats.numpy(), train=False)
         result["head"] = max(max_relative_difference(outputs[k], expected[k].numpy()) for k in expected)
     return result

@@ -16,11 +16,11 @@ import pytest
 import torch
 
 import convert
-from convert import torch_reference
 from convert.__main__ import main
 from convert.verify import compare
 from pcjax import model as pc_model
 from pcjax import resnet as pc_resnet
+from reference import torch_functional
 from reference.torch_models import decode_reference, random_head, random_resnet
 
 RTOL = 1e-4  # max |jax - torch| / max |torch|
@@ -420,7 +420,7 @@ def test_verify_is_small_for_a_good_conversion_and_catches_a_bad_one(files, nets
     images = torch.randn(2, 3, 32, 32)
     with torch.no_grad():  # the verifier's functional torch model is itself checked against reference/torch_models.py
         assert (
-            max_rel(torch_reference.resnet_features(conversion.torch["encoder"], images), nets[0].features(images))
+            max_rel(torch_functional.resnet_features(conversion.torch["encoder"], images), nets[0].features(images))
             < 1e-6
         )
     good = compare(conversion.params, conversion.state, conversion.torch, batch=3, size=64)
