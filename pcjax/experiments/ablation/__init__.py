@@ -199,32 +199,47 @@ def curves_plot(path: str, plan: list, names=VARIANTS) -> None:
     save_figure_png(fig, path)
 
 
-def run_ablation(base: configs.TrainConfig, out: str, seeds: int, say=print, train: bool = True) -> dict:
-    """Train every unfinished run of the plan (resuming an interrupted one), then write the table and plots.
-    train=False writes them from the finished runs only, naming the missing ones under the table (a partial
-    ablation). Returns the aggregated table."""
-    from pcjax import evaluation, training
-    from pcjax.files import atomic_write_bytes, atomic_write_json
+def train_unfinished(plan: list, say=print) -> None:
+    """Train every run of `plan` [(name, seed, TrainConfig)] that has no eval.json yet, resuming an interrupted
+    one from its newest checkpoint."""
+    from pcjax import training
     from pcjax.runlog import RunLog, format_duration
 
-    plan = run_configs(base, out, seeds)
     started = time.perf_counter()
-    for k, (variant, seed, config) in enumerate(plan, start=1):
-        if is_finished(config) or not train:
+    for k, (name, seed, config) in enumerate(plan, start=1):
+        if is_finished(config):
             continue
-        say(f"[{k}/{len(plan)}] {variant}, seed {seed} -> {config.run_folder}")
+        say(f"[{k}/{len(plan)}] {name}, seed {seed} -> {config.run_folder}")
         log = RunLog(config.run_folder, True)
         try:
             training.train(config, log, resume=True)
         finally:
             log.close()
         say(f"  {format_duration(time.perf_counter() - started)} elapsed")
+
+
+def finished_results(plan: list) -> tuple:
+    """({name: [run_results of each finished run, in plan order]}, ["name, seed k" of each unfinished run])."""
     results, missing = {}, []
-    for variant, seed, config in plan:
+    for name, seed, config in plan:
         if is_finished(config):
-            results.setdefault(variant, []).append(run_results(config))
+            results.setdefault(name, []).append(run_results(config))
         else:
-            missing.append(f"{variant}, seed {seed}")
+            missing.append(f"{name}, seed {seed}")
+    return results, missing
+
+
+def run_ablation(base: configs.TrainConfig, out: str, seeds: int, say=print, train: bool = True) -> dict:
+    """Train every unfinished run of the plan (resuming an interrupted one), then write the table and plots.
+    train=False writes them from the finished runs only, naming the missing ones under the table (a partial
+    ablation). Returns the aggregated table."""
+    from pcjax import evaluation
+    from pcjax.files import atomic_write_bytes, atomic_write_json
+
+    plan = run_configs(base, out, seeds)
+    if train:
+        train_unfinished(plan, say)
+    results, missing = finished_results(plan)
     table = aggregate(results)
     paper = evaluation.read_paper_tables().get("ablation_loss", {})
     heading = (

@@ -19,7 +19,6 @@ error; the first epoch at which validation Acc30 reaches REACH), OUT/initializat
 
 import dataclasses
 import os
-import time
 
 import numpy as np
 
@@ -151,31 +150,18 @@ def run_initialization(base: configs.TrainConfig, out: str, seeds: int, say=prin
     """Pretrain, then train every unfinished fine-tuning run (resuming an interrupted one), then write the table
     and the curves. train=False writes them from the finished runs only, naming the missing ones under the table.
     Returns {start: {group: {metric: (mean, std, n)}}}."""
-    from pcjax import evaluation, training
+    from pcjax import evaluation
     from pcjax.files import atomic_write_bytes, atomic_write_json
-    from pcjax.runlog import RunLog, format_duration
 
     plan = run_configs(base, out, seeds)
-    started = time.perf_counter()
     if train:
         run_pretraining(base, out, say)
-    for k, (start, seed, config) in enumerate(plan, start=1):
-        if ablation.is_finished(config) or not train:
-            continue
-        say(f"[{k}/{len(plan)}] from {start}, seed {seed} -> {config.run_folder}")
-        log = RunLog(config.run_folder, True)
-        try:
-            training.train(config, log, resume=True)
-        finally:
-            log.close()
-        say(f"  {format_duration(time.perf_counter() - started)} elapsed")
-    results, reached, missing = {}, {}, []
-    for start, seed, config in plan:
+        ablation.train_unfinished(plan, say)
+    results, missing = ablation.finished_results(plan)
+    reached = {}
+    for start, _, config in plan:
         if ablation.is_finished(config):
-            results.setdefault(start, []).append(ablation.run_results(config))
             reached.setdefault(start, []).append(epoch_reached(run_epochs(config)))
-        else:
-            missing.append(f"{start}, seed {seed}")
     table = ablation.aggregate(results)
     paper = evaluation.read_paper_tables().get("ablation_initialisation_pascal3d", {})
     heading = (
