@@ -1,4 +1,5 @@
-"""The package surface: the public API of the README exists, and pcjax imports and runs without torch."""
+"""The package surface: the public API of the README exists, and pcjax (and reference's measurement helpers) import
+and run without torch."""
 
 import subprocess
 import sys
@@ -7,6 +8,7 @@ import jax
 import numpy as np
 
 import pcjax
+from tests.support.cli_runs import REPO
 
 
 def test_public_api_runs_with_the_documented_shapes_and_units(tmp_path):
@@ -68,10 +70,11 @@ import jax, numpy as np
 import pcjax
 from pcjax import data, geometry, head, losses, metrics, model, nn, pose, resnet, train_step, checkpoint
 from pcjax.data import augment, build, loader, synthetic, table
+import reference, reference.memory, reference.timing  # the measurement helpers need no torch either
 params, state = pcjax.model.init(jax.random.PRNGKey(0), "resnet18")
 x = np.random.default_rng(0).normal(size=(2, 32, 32, 3)).astype(np.float32)
 print(pcjax.model.predict(params, state, x).shape)
 """
-    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300, cwd=REPO)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "(2, 3)"
