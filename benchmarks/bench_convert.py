@@ -18,8 +18,8 @@ import tempfile
 
 import torch
 
-from convert import core, layout, torch_files
 from pcjax import model as pc_model
+from pcjax.convert import core, layout, torch_files
 from reference.timing import Timer, fastest
 
 TARGET_S = 3.0

@@ -1,4 +1,4 @@
-"""convert/: torch checkpoints in every supported layout -> pcjax trees -> torch, checked against torch models.
+"""pcjax.convert: torch checkpoints in every supported layout -> pcjax trees -> torch, checked against torch models.
 
 Checkpoints are built here from reference/torch_models.py with random weights and random batch-norm statistics.
 Most checks use resnet18 at 64x64 (cheap); one checks resnet50 in the MoCo v2 layout.
@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 import torch
 
-import convert
-from convert.__main__ import main
-from convert.verify import compare
+from pcjax import convert
 from pcjax import model as pc_model
 from pcjax import resnet as pc_resnet
+from pcjax.convert.__main__ import main
+from pcjax.convert.verify import compare
 from reference import torch_functional
 from reference.torch_models import decode_reference, random_head, random_resnet
 

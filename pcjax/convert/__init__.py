@@ -1,13 +1,15 @@
 """Torch checkpoints (MoCo v1/v2, torchvision ResNets, PoseContrast) to pcjax weights, and back.
 
+    from pcjax import convert
     params, state = convert.load_torch_checkpoint("moco_v2_800ep_pretrain.pth.tar")   # arch inferred
     convert.save_torch_checkpoint("out.pth", params, state)                          # net_feat/net_vp or plain
     convert.save_moco_checkpoint("moco.pth.tar", params, state, epoch=200)          # pcjax.moco trees, official layout
 
-Command line: ``python -m convert SRC DST [--arch ARCH] [--verify]``. Needs torch; ``import pcjax`` does not.
+Command line: ``pcjax-convert SRC DST [--arch ARCH] [--verify]`` (from a clone also ``python -m convert``). Needs
+torch (the ``convert`` extra); ``import pcjax`` does not import this package.
 """
 
-from convert.core import (
+from pcjax.convert.core import (
     Conversion,
     convert_to_safetensors,
     load_torch_checkpoint,
@@ -16,7 +18,7 @@ from convert.core import (
     save_torch_checkpoint,
     torch_state_dicts,
 )
-from convert.errors import (
+from pcjax.convert.errors import (
     ArchitectureError,
     ConversionError,
     KeyMismatchError,
@@ -24,7 +26,7 @@ from convert.errors import (
     UnknownFormatError,
     UnsafeCheckpointError,
 )
-from convert.moco import moco_state_dict, save_moco_checkpoint
+from pcjax.convert.moco import moco_state_dict, save_moco_checkpoint
 
 __all__ = [
     "ArchitectureError",

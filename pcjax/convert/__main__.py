@@ -1,4 +1,4 @@
-"""python -m convert SRC DST [--arch ARCH] [--verify]
+"""pcjax-convert SRC DST [--arch ARCH] [--verify]   (from a clone also: python -m convert)
 
 A torch checkpoint SRC (MoCo v1/v2, PoseContrast's re-saved MoCo, torchvision, PoseContrast ckpt.pth) becomes a
 pcjax safetensors weights file DST; a pcjax weights file SRC becomes a torch checkpoint DST (net_feat/net_vp
@@ -17,7 +17,7 @@ VERIFY_TOLERANCE = 1e-4
 
 
 def _parser():
-    parser = OneLineParser(prog="python -m convert", description=__doc__.split("\n\n")[1])
+    parser = OneLineParser(prog="pcjax-convert", description=__doc__.split("\n\n")[1])
     parser.add_argument("src", help="torch checkpoint (.pth/.pth.tar) or pcjax weights file (.safetensors)")
     parser.add_argument("dst", help="output: .safetensors for a torch SRC, a torch file for a safetensors SRC")
     parser.add_argument(
@@ -41,14 +41,14 @@ def _parser():
 
 
 def _print_counts(params, state):
-    from convert.core import count_tensors
+    from pcjax.convert.core import count_tensors
 
     trained, buffers, scalars = count_tensors(params, state)
     print(f"tensors: {trained + buffers} ({trained} trained, {buffers} batch-norm state); parameters: {scalars:,}")
 
 
 def _to_weights(args, start):
-    from convert.core import FORMAT_DESCRIPTIONS, convert_to_safetensors, summarize_dropped
+    from pcjax.convert.core import FORMAT_DESCRIPTIONS, convert_to_safetensors, summarize_dropped
 
     conversion = convert_to_safetensors(args.src, args.dst, args.arch)
     seconds = time.perf_counter() - start
@@ -65,9 +65,9 @@ def _to_weights(args, start):
 
 
 def _to_torch(args, start):
-    from convert.core import read_weights, torch_checkpoint_object, torch_state_dicts
-    from convert.errors import ArchitectureError
-    from convert.torch_files import write_torch_file
+    from pcjax.convert.core import read_weights, torch_checkpoint_object, torch_state_dicts
+    from pcjax.convert.errors import ArchitectureError
+    from pcjax.convert.torch_files import write_torch_file
 
     params, state = read_weights(args.src)
     arch, parts = torch_state_dicts(params, state, args.src)
@@ -86,8 +86,8 @@ def _to_torch(args, start):
 def main(argv=None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
-    from convert.core import is_safetensors
-    from convert.errors import ConversionError
+    from pcjax.convert.core import is_safetensors
+    from pcjax.convert.errors import ConversionError
 
     start = time.perf_counter()
     reverse = is_safetensors(args.src)
@@ -112,7 +112,7 @@ def main(argv=None) -> int:
         return 2
     if not args.verify:
         return 0
-    from convert.verify import compare
+    from pcjax.convert.verify import compare
     from pcjax.onednn import OneDNNUnavailable
 
     try:

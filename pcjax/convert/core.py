@@ -6,10 +6,10 @@ from pathlib import Path
 
 import numpy as np
 
-from convert import layout
-from convert.errors import BadValuesError, NotACheckpointError, UnknownFormatError
-from convert.torch_files import identify, read_torch_file, write_torch_file
 from pcjax import model as pc_model
+from pcjax.convert import layout
+from pcjax.convert.errors import BadValuesError, NotACheckpointError, UnknownFormatError
+from pcjax.convert.torch_files import identify, read_torch_file, write_torch_file
 
 FORMAT_DESCRIPTIONS = {
     "moco-v1": "MoCo v1 release",
@@ -148,7 +148,7 @@ def read_weights(path) -> tuple:
 def convert_to_safetensors(src, dst, arch: str | None = None) -> Conversion:
     """Read a torch checkpoint and write a pcjax weights file (atomic), with metadata naming its origin."""
     conversion = read_torch_checkpoint(src, arch)
-    metadata = {"source": Path(src).name, "source_format": conversion.format, "converted_by": "python -m convert"}
+    metadata = {"source": Path(src).name, "source_format": conversion.format, "converted_by": "pcjax-convert"}
     pc_model.save(dst, conversion.params, conversion.state, metadata)
     return conversion
 

@@ -12,9 +12,9 @@ import jax
 import numpy as np
 import torch
 
-from convert.errors import ArchitectureError, KeyMismatchError
 from pcjax import head as pc_head
 from pcjax import resnet as pc_resnet
+from pcjax.convert.errors import ArchitectureError, KeyMismatchError
 from pcjax.model import flatten, unflatten
 
 STATE_LEAVES = ("running_mean", "running_var", "num_batches_tracked")

@@ -7,7 +7,7 @@
 
 Only tensors and plain containers, so `torch.load(path, weights_only=True)` reads it; the official main_lincls.py
 loads its encoder_q into a torchvision ResNet (fc aside), main_moco.py --resume takes it whole, and
-convert.load_torch_checkpoint reads it back as "moco-v2" (encoder_q without the projection MLP).
+pcjax.convert.load_torch_checkpoint reads it back as "moco-v2" (encoder_q without the projection MLP).
 """
 
 import os
@@ -15,9 +15,9 @@ import os
 import numpy as np
 import torch
 
-from convert import layout
-from convert.errors import UnknownFormatError
-from convert.torch_files import write_torch_file
+from pcjax.convert import layout
+from pcjax.convert.errors import UnknownFormatError
+from pcjax.convert.torch_files import write_torch_file
 from pcjax.model import flatten
 
 PREFIX = "module."

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from convert.errors import NotACheckpointError, UnknownFormatError, UnsafeCheckpointError
+from pcjax.convert.errors import NotACheckpointError, UnknownFormatError, UnsafeCheckpointError
 
 # Encoder sub-modules that are not part of the backbone: torchvision's classifier, MoCo's projection (fc),
 # SwAV's projection head and prototypes. They are dropped, and listed in the report.

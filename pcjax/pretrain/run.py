@@ -3,7 +3,7 @@
 Writes under the run folder: train.log, metrics.jsonl (one JSON object per step and per epoch), checkpoints/step-…/
 (pcjax.checkpoint: every epoch and every save_every steps, the newest two kept; what --resume continues exactly),
 and at the end weights.safetensors (the query encoder's ResNet as a pcjax weights file, which `train.py --init`
-takes) and, when torch is installed, moco_v2.pth.tar in the official MoCo layout (convert.save_moco_checkpoint).
+takes) and, when torch is installed, moco_v2.pth.tar in the official MoCo layout (pcjax.convert's save_moco_checkpoint).
 Errors as train.py's (pcjax.training): NonFiniteLoss, Interrupted (SIGTERM / SIGINT: the step finishes and is
 checkpointed), ValueError / OSError for bad input.
 """
@@ -246,7 +246,7 @@ def write_outputs(run: Run) -> None:
     model.save(weights, {"encoder": moco.backbone_of(params["encoder_q"])}, {"encoder": state["encoder_q"]}, meta)
     run.log.info(f"wrote {weights} (train.py --init takes it)")
     try:
-        import convert
+        from pcjax import convert
     except ImportError as error:
         run.log.info(f"no {TORCH_CHECKPOINT}: torch is not installed ({error}); install it and --resume to write it")
         return

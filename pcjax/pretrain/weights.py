@@ -1,10 +1,10 @@
 """Reading the weights `train.py --init` starts from: a pcjax weights file, or a torch checkpoint (the official
-MoCo layout that `python -m pcjax.pretrain` writes, MoCo releases, torchvision, PoseContrast) read through convert/,
-which needs torch."""
+MoCo layout that `python -m pcjax.pretrain` writes, MoCo releases, torchvision, PoseContrast) read through
+pcjax.convert, which needs torch."""
 
 
 def is_torch_file(path) -> bool:
-    """Whether path is a file that is not safetensors (so a torch checkpoint, if anything convert/ reads)."""
+    """Whether path is a file that is not safetensors (so a torch checkpoint, if anything pcjax.convert reads)."""
     import os
 
     if not os.path.isfile(path):
@@ -22,11 +22,11 @@ def load_init(path):
     if not is_torch_file(path):
         return model.load(path)
     try:
-        import convert
+        from pcjax import convert
     except ImportError as error:
         raise ValueError(
             f"{path} is a torch checkpoint: reading it needs torch ({error}); or convert it where torch is, with "
-            "python -m convert SRC DST.safetensors"
+            "pcjax-convert SRC DST.safetensors"
         ) from None
     import jax.numpy as jnp
 
