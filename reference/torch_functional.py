@@ -1,5 +1,5 @@
 """A functional PyTorch forward pass straight from state_dicts, to check converted weights against (convert's
---verify, convert/verify.py).
+--verify, pcjax/convert/verify.py).
 
 Independent of pcjax and of any torchvision install: it reads the torchvision / BaselineEstimator key names
 directly. Eval mode only (batch norm uses the running statistics). Images NCHW.
