@@ -30,7 +30,7 @@ def moco_v2_checkpoint(seed: int = 0) -> dict:
     gen = torch.Generator().manual_seed(seed)
     state_dict = {}
     for encoder in ("encoder_q", "encoder_k"):
-        for name, (_, shape) in layout.expected_layout("encoder", "resnet50").items():
+        for name, (_, shape, _) in layout.expected_layout("encoder", "resnet50").items():
             if name.endswith("num_batches_tracked"):
                 tensor = torch.tensor(500_000, dtype=torch.int64)
             else:

@@ -2,7 +2,7 @@
 
 Every consumer goes through the record, never through the family's module: the model (init, forward, the
 architecture a tree holds), batch-norm folding (`pcjax.fold`: which BatchNorm follows which conv) and the torch
-converter (`convert.layout`: the torch names of the family's tensors). A new backbone is a module with these
+converter (`pcjax.convert.layout`: the torch names of the family's tensors). A new backbone is a module with these
 functions, one `Backbone` and its entries in `pcjax.model.BACKBONES`.
 """
 

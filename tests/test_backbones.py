@@ -110,3 +110,26 @@ def test_torch_names_follow_the_record_prefixes_both_ways():
     assert TOY.torch_name("stem.conv.weight") == "features.0.weight"
     assert TOY.pcjax_name("features.1.running_var") == "stem.bn.running_var"
     assert TOY.torch_name("stem.convex.weight") == "stem.convex.weight"  # whole dotted parts only
+
+
+def test_the_toy_converts_to_a_torch_checkpoint_with_its_torch_names_and_back(toy, tmp_path, request):
+    pytest.importorskip("torch")
+    from pcjax import convert
+    from pcjax.convert import layout, torch_files
+
+    request.addfinalizer(layout.expected_layout.cache_clear)  # no "toy" layout outlives the registration
+    params, state = toy
+    path = tmp_path / "toy.pth"
+    assert convert.save_torch_checkpoint(path, params, state) == "toy"
+    saved = torch_files.read_torch_file(str(path))
+    assert sorted(saved["net_feat"]) == [
+        *("features.0.weight", "features.1.bias", "features.1.num_batches_tracked"),
+        *("features.1.running_mean", "features.1.running_var", "features.1.weight"),
+    ]
+    conversion = convert.read_torch_checkpoint(path)  # arch inferred from the torch names
+    assert (conversion.arch, conversion.arch_inferred) == ("toy", True)
+    np.testing.assert_array_equal(
+        model.predict(conversion.params, conversion.state, images()), model.predict(params, state, images())
+    )
+    with pytest.raises(convert.ArchitectureError, match="toy, not the requested resnet18"):
+        convert.read_torch_checkpoint(path, arch="resnet18")

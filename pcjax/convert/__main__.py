@@ -1,4 +1,4 @@
-"""pcjax-convert SRC DST [--arch ARCH] [--verify]   (from a clone also: python -m convert)
+"""pcjax-convert SRC DST [--arch ARCH] [--verify]   (from a clone also: python -m convert, python -m pcjax.convert)
 
 A torch checkpoint SRC (MoCo v1/v2, PoseContrast's re-saved MoCo, torchvision, PoseContrast ckpt.pth) becomes a
 pcjax safetensors weights file DST; a pcjax weights file SRC becomes a torch checkpoint DST (net_feat/net_vp
@@ -12,6 +12,7 @@ import sys
 import time
 
 from pcjax.cli import OneLineParser, check_outputs_apart, int_at_least
+from pcjax.model import BACKBONES
 
 VERIFY_TOLERANCE = 1e-4
 
@@ -22,7 +23,7 @@ def _parser():
     parser.add_argument("dst", help="output: .safetensors for a torch SRC, a torch file for a safetensors SRC")
     parser.add_argument(
         "--arch",
-        choices=("resnet18", "resnet34", "resnet50", "resnet101"),
+        choices=tuple(BACKBONES),
         default=None,
         help="expected architecture (default: inferred from the keys; a mismatch is an error)",
     )

@@ -46,8 +46,8 @@ class Conversion:
 def read_torch_checkpoint(path, arch: str | None = None) -> Conversion:
     """Read any supported torch checkpoint (recognised by content) and check it tensor by tensor.
 
-    arch: "resnet18" | "resnet34" | "resnet50" | "resnet101", or None to infer it from the keys (a mismatch
-    between the two is an error). Raises a ConversionError subclass whose message names the file and keys.
+    arch: a name of pcjax.model.BACKBONES ("resnet18", …), or None to infer it from the keys (a mismatch between
+    the two is an error). Raises a ConversionError subclass whose message names the file and keys.
     """
     path = os.fspath(path)
     checkpoint = identify(read_torch_file(path), path)
@@ -93,8 +93,8 @@ def torch_state_dicts(params: dict, state: dict, path="weights") -> tuple:
     unknown = sorted(set(params) - set(layout.PARTS))
     if unknown or "encoder" not in params:
         raise UnknownFormatError(f"{path}: expected params 'encoder' and optionally 'head', found {sorted(params)}")
-    parts = layout.pytrees_to_torch(params, state)
-    arch = layout.resolve_arch(parts["encoder"], None, path)
+    arch = layout.tree_arch(params["encoder"], path)
+    parts = layout.pytrees_to_torch(params, state, arch)
     layouts = {part: layout.expected_layout(part, arch) for part in parts}
     layout.check_parts(parts, layouts, {part: f"{part}." for part in parts}, path)
     return arch, {part: layout.torch_order(sd) for part, sd in parts.items()}

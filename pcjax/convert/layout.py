@@ -1,19 +1,19 @@
 """Torch <-> JAX tensor layouts, and the tensors each architecture expects (read off pcjax's own init).
 
 A torch name ``layer1.0.conv1.weight`` is the JAX leaf ``params["encoder"]["layer1"]["0"]["conv1"]["weight"]``;
-batch-norm running statistics go to ``state``. Conv kernels OIHW <-> HWIO, linear weights (out, in) <-> (in, out);
-nothing else changes (no renaming, no dtype change).
+batch-norm running statistics go to ``state``. An encoder family whose torch module names differ from its pcjax
+keys says how in its record (`Backbone.torch_prefixes`, pcjax/backbones.py); the ResNets' are the same. Conv
+kernels OIHW <-> HWIO, linear weights (out, in) <-> (in, out); nothing else changes (no dtype change).
 """
 
 import functools
-import re
 
 import jax
 import numpy as np
 import torch
 
 from pcjax import head as pc_head
-from pcjax import resnet as pc_resnet
+from pcjax import model as pc_model
 from pcjax.convert.errors import ArchitectureError, KeyMismatchError
 from pcjax.model import flatten, unflatten
 
@@ -30,7 +30,6 @@ _LEAF_RANK = {
     leaf: rank for rank, leaf in enumerate(("weight", "bias", "running_mean", "running_var", "num_batches_tracked"))
 }
 PARTS = ("encoder", "head")
-_BLOCK_KEY = re.compile(r"layer([1-4])\.(\d+)\.")
 
 
 def torch_to_jax(array: np.ndarray) -> np.ndarray:
@@ -61,53 +60,63 @@ def _torch_shape(shape) -> tuple:
 
 @functools.lru_cache(maxsize=16)
 def expected_layout(part: str, arch: str) -> dict:
-    """{torch name: ("params" | "state", torch shape)} of pcjax's encoder or head for ``arch``."""
+    """{torch name: ("params" | "state", torch shape, pcjax dotted key)} of pcjax's encoder or head for ``arch``."""
+    family = pc_model.backbone(arch)
     if part == "encoder":
-        build = lambda: pc_resnet.init(jax.random.key(0), arch)
+        build, torch_name = lambda: family.init(jax.random.key(0), arch), family.torch_name
     else:
-        build = lambda: pc_head.init(jax.random.key(0), pc_resnet.feature_dim(arch))
+        build, torch_name = lambda: pc_head.init(jax.random.key(0), family.feature_dim(arch)), str
     params, state = jax.eval_shape(build)
-    layout = {name: ("params", _torch_shape(leaf.shape)) for name, leaf in flatten(params).items()}
-    layout.update({name: ("state", _torch_shape(leaf.shape)) for name, leaf in flatten(state).items()})
-    return layout
+    groups = {"params": flatten(params), "state": flatten(state)}
+    return {
+        torch_name(key): (group, _torch_shape(leaf.shape), key) for group, leaves in groups.items()
+        for key, leaf in leaves.items()
+    }  # fmt: skip
 
 
-def describe_arch(arch: str) -> str:
-    block, depths = pc_resnet.ARCHS[arch]
-    return f"{arch} ({block} blocks {depths})"
-
-
-def infer_arch(names) -> tuple:
-    """(arch or None, description) from ResNet state_dict names: block type from conv3, depths from block indices."""
-    depths = [0, 0, 0, 0]
+def _skeleton(names) -> dict:
+    """Dotted names -> nested dicts of their parts (leaves {}): the structure a family's arch_of reads."""
+    tree = {}
     for name in names:
-        found = _BLOCK_KEY.match(str(name))
-        if found:
-            stage = int(found.group(1)) - 1
-            depths[stage] = max(depths[stage], int(found.group(2)) + 1)
-    block = "bottleneck" if any(re.fullmatch(r"layer\d\.\d+\.conv3\.weight", str(n)) for n in names) else "basic"
-    for arch, spec in pc_resnet.ARCHS.items():
-        if spec == (block, tuple(depths)):
-            return arch, describe_arch(arch)
-    return None, f"{block} blocks {tuple(depths)}"
+        node = tree
+        for part in name.split("."):
+            node = node.setdefault(part, {})
+    return tree
+
+
+def infer_arch(names) -> str:
+    """The architecture encoder state_dict names show, each family reading them as its pcjax keys; ValueError
+    saying what they hold when no registered architecture has them (pcjax.model.first_arch)."""
+    names = [str(name) for name in names]
+    families = pc_model.families()
+    return pc_model.first_arch((family, _skeleton(map(family.pcjax_name, names))) for family in families)
 
 
 def resolve_arch(names, arch, path) -> str:
     """The architecture to convert to: inferred from the names, checked against ``arch`` when given."""
-    if arch is not None and arch not in pc_resnet.ARCHS:
-        raise ArchitectureError(
-            f"{path}: unsupported architecture {arch!r}; choose one of {', '.join(pc_resnet.ARCHS)}"
-        )
-    inferred, found = infer_arch(names)
-    if arch is None and inferred is None:
-        choices = "; ".join(describe_arch(a) for a in pc_resnet.ARCHS)
-        raise ArchitectureError(
-            f"{path}: cannot tell the architecture: the file has {found}, which is none of {choices} "
-            "(pass arch= / --arch to check its tensors against one)"
-        )
+    known = ", ".join(pc_model.BACKBONES)
+    if arch is not None and arch not in pc_model.BACKBONES:
+        raise ArchitectureError(f"{path}: unsupported architecture {arch!r}; choose one of {known}")
+    try:
+        inferred = infer_arch(names)
+    except ValueError as err:
+        if arch is None:
+            raise ArchitectureError(
+                f"{path}: cannot tell the architecture ({err}); pass arch= / --arch to check its tensors against "
+                f"one of {known}"
+            ) from None
+        inferred = None
     if arch is not None and inferred is not None and inferred != arch:
-        raise ArchitectureError(f"{path}: the checkpoint holds a {describe_arch(inferred)}, not the requested {arch}")
+        raise ArchitectureError(f"{path}: the checkpoint holds a {inferred}, not the requested {arch}")
     return arch or inferred
+
+
+def tree_arch(encoder_params: dict, path) -> str:
+    """The architecture of a pcjax encoder tree (pcjax.model.encoder_arch); ArchitectureError naming ``path``."""
+    try:
+        return pc_model.encoder_arch(encoder_params)
+    except ValueError as err:
+        raise ArchitectureError(f"{path}: {err}") from None
 
 
 def check_part(sd: dict, layout: dict, where: str) -> tuple:
@@ -154,8 +163,8 @@ def torch_to_pytrees(parts: dict, layouts: dict) -> tuple:
     """{part: torch state_dict} (checked) -> (params, state) nested dicts of numpy arrays in JAX layout."""
     flat = {"params": {}, "state": {}}
     for part, sd in parts.items():
-        for name, (group, _) in layouts[part].items():
-            flat[group][f"{part}.{name}"] = torch_to_jax(sd[name].detach().numpy())
+        for name, (group, _, key) in layouts[part].items():
+            flat[group][f"{part}.{key}"] = torch_to_jax(sd[name].detach().numpy())
     return unflatten(flat["params"]), unflatten(flat["state"])
 
 
@@ -173,21 +182,23 @@ def torch_order(sd: dict) -> dict:
     return {name: sd[name] for name in sorted(sd, key=_torch_sort_key)}
 
 
-def pytrees_to_torch(params: dict, state: dict) -> dict:
-    """(params, state) in JAX layout -> {part: torch state_dict} for each part present ("encoder", "head").
+def pytrees_to_torch(params: dict, state: dict, arch: str) -> dict:
+    """(params, state) in JAX layout -> {part: torch state_dict} for each part present ("encoder", "head"), the
+    encoder's names those of ``arch``'s family.
 
     Tensors are fresh CPU tensors in torch layout and dtype (num_batches_tracked int64, as torch keeps it).
     """
+    names = {"encoder": pc_model.backbone(arch).torch_name, "head": str}
     parts = {}
     for part in PARTS:
         if part not in params:
             continue
         flat = {**flatten(params[part]), **flatten(state.get(part, {}))}
         sd = {}
-        for name, value in flat.items():
+        for key, value in flat.items():
             array = jax_to_torch(np.asarray(value))
-            if name.endswith(".num_batches_tracked"):
+            if key.endswith(".num_batches_tracked"):
                 array = array.astype(np.int64)
-            sd[name] = torch.from_numpy(array)
+            sd[names[part](key)] = torch.from_numpy(array)
         parts[part] = sd
     return parts

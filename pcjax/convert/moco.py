@@ -26,22 +26,16 @@ PROJECTION = ("fc.0.weight", "fc.0.bias", "fc.2.weight", "fc.2.bias")
 
 
 def encoder_state_dict(params: dict, state: dict, path="weights") -> tuple:
-    """One MoCo encoder (ResNet + "fc" MLP) in JAX layout -> (arch, torch state_dict in torch's key order).
-    The ResNet part is checked against the architecture's layout, tensor by tensor."""
-    sd = {}
-    for name, value in {**flatten(params), **flatten(state)}.items():
-        array = layout.jax_to_torch(np.asarray(value))
-        sd[name] = torch.from_numpy(array.astype(np.int64) if name.endswith(".num_batches_tracked") else array)
-    backbone = {name: value for name, value in sd.items() if not name.startswith("fc.")}
-    arch = layout.resolve_arch(backbone, None, path)
-    layout.check_parts({"encoder": backbone}, {"encoder": layout.expected_layout("encoder", arch)}, {}, path)
-    if sorted(name for name in sd if name.startswith("fc.")) != [
-        "fc.0.bias",
-        "fc.0.weight",
-        "fc.2.bias",
-        "fc.2.weight",
-    ]:
+    """One MoCo encoder (backbone + "fc" MLP) in JAX layout -> (arch, torch state_dict in torch's key order).
+    The backbone part is checked against the architecture's layout, tensor by tensor."""
+    backbone = {name: value for name, value in params.items() if name != "fc"}
+    arch = layout.tree_arch(backbone, path)
+    sd = layout.pytrees_to_torch({"encoder": backbone}, {"encoder": state}, arch)["encoder"]
+    layout.check_parts({"encoder": sd}, {"encoder": layout.expected_layout("encoder", arch)}, {}, path)
+    projection = {f"fc.{name}": value for name, value in flatten(params.get("fc", {})).items()}
+    if sorted(projection) != sorted(PROJECTION):
         raise UnknownFormatError(f"{path}: the encoder's projection is not MoCo v2's fc.0 / fc.2 MLP")
+    sd.update({name: torch.from_numpy(layout.jax_to_torch(np.asarray(value))) for name, value in projection.items()})
     return arch, layout.torch_order(sd)
 
 
