@@ -46,7 +46,7 @@ class TrainConfig:
     )
     arch: str = _option("resnet50", "encoder architecture", choices=ARCHS, trajectory=True)
     init: str | None = _option(
-        None, "weights file from `python -m convert` (encoder, optionally head); default random", trajectory=True
+        None, "weights file from `pcjax-convert` (encoder, optionally head); default random", trajectory=True
     )
     bs: int = _option(
         32,

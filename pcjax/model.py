@@ -173,7 +173,7 @@ def read_metadata(path) -> dict:
 
 
 def load(path):
-    """Read a weights file written by save (or by `python -m convert`). Returns (params, state) of jnp arrays.
+    """Read a weights file written by save (or by `pcjax-convert`). Returns (params, state) of jnp arrays.
 
     Checked before anything runs by `check_parameters`, each error naming the file and the first bad entry.
     Floats are cast to the model's float32.
@@ -193,7 +193,7 @@ def load(path):
 
 def check_parameters(params, state, source, stored_arch: str | None = None, *, cast: bool = True):
     """The one check of a loaded (params, state), whatever held it: a weights file (`load`), a training checkpoint
-    folder (evaluation.load_weights), a converted torch file (convert). Raises ValueError naming `source` and the
+    folder (evaluation.load_weights), a converted torch file (pcjax.convert). Raises ValueError naming `source` and the
     first bad entry: params and state groups of tensors; the parts (encoder and/or head, state only for parts with
     params); every entry of each part, key by key, shape by shape and float or integer as the model's (encoder:
     the architecture its keys show, which must be `stored_arch` when given; head alone: the width of its first

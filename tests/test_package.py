@@ -6,6 +6,7 @@ import sys
 
 import jax
 import numpy as np
+import pytest
 
 import pcjax
 from tests.support.cli_runs import REPO
@@ -78,3 +79,17 @@ print(pcjax.model.predict(params, state, x).shape)
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300, cwd=REPO)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "(2, 3)"
+
+
+def test_the_torch_converter_installs_under_pcjax_with_its_command():
+    """No top-level `convert` in site-packages (a name other distributions use): the converter is pcjax.convert and
+    its command pcjax-convert; the repository's convert/ only forwards to it, for `python -m convert` in a clone."""
+    from setuptools import find_packages
+
+    tomllib = pytest.importorskip("tomllib")  # Python >= 3.11
+    project = tomllib.loads((REPO / "pyproject.toml").read_text())
+    installed = find_packages(REPO, include=project["tool"]["setuptools"]["packages"]["find"]["include"])
+    assert "pcjax.convert" in installed and not any(name.split(".")[0] == "convert" for name in installed)
+    assert project["project"]["scripts"]["pcjax-convert"] == "pcjax.convert.__main__:main"
+    shim = subprocess.run([sys.executable, "-m", "convert", "only-one"], cwd=REPO, capture_output=True, text=True)
+    assert shim.returncode == 2 and "required: dst" in shim.stderr  # pcjax.convert's own parser answered
