@@ -25,7 +25,7 @@ import subprocess
 import sys
 import tempfile
 
-from reference.timing import Timer
+from reference.timing import Timer, median_seconds
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -64,6 +64,29 @@ def alternate(runs: dict, reps: int) -> dict:
                 runs[name]()
             times[name].append(timer.wall_s)
     return times
+
+
+def steady_blocks(runs: dict, reps: int, steps: int = 3) -> dict:
+    """{name: zero-argument callable} -> {name: [median seconds of each block]}: per repetition every run in turn
+    (rotating who goes first) takes one untimed step after the switch of framework, then `steps` timed ones,
+    so a row shows the steady cost of a step once the other framework's buffers and caches are gone."""
+    names = list(runs)
+    times = {name: [] for name in names}
+    for rep in range(reps):
+        for name in names[rep % len(names) :] + names[: rep % len(names)]:
+            times[name].append(median_seconds(runs[name], steps, warmup=1))
+    return times
+
+
+def best_against_best(rows: list) -> dict:
+    """pcjax's fastest row against PyTorch's fastest row (by median throughput): {"pcjax", "torch": row names,
+    "ratio": pcjax throughput / torch throughput}."""
+
+    def fastest(of_pcjax: bool) -> dict:
+        return max((r for r in rows if r["name"].startswith("pcjax") == of_pcjax), key=lambda r: r["throughput"])
+
+    pcjax, torch = fastest(True), fastest(False)
+    return {"pcjax": pcjax["name"], "torch": torch["name"], "ratio": pcjax["throughput"] / torch["throughput"]}
 
 
 def summarise(times: dict, items: int, reference: str, unit: str) -> list:
@@ -122,7 +145,6 @@ def train_figure(arch, size, b, reps, *, extras=False) -> dict:
 
     models = w.torch_models(arch)
     trees = w.jax_trees(*models)
-    load_before = os.getloadavg()[0]
     runs, compile_s = {}, {}
     runs["pcjax"], compile_s["pcjax"] = w.jax_train_step(arch, size, b, trees=trees)
     if extras:
@@ -131,13 +153,31 @@ def train_figure(arch, size, b, reps, *, extras=False) -> dict:
     if extras:
         runs["torch channels_last"] = w.torch_train_step(arch, size, b, channels_last=True, models=w.torch_models(arch))
         runs["torch bf16 autocast"] = w.torch_train_step(arch, size, b, bf16=True, models=w.torch_models(arch))
+        runs["torch bf16 channels_last"] = w.torch_train_step(
+            arch, size, b, bf16=True, channels_last=True, models=w.torch_models(arch)
+        )
     for name, run in runs.items():  # warm-up (torch: allocator, oneDNN primitive caches)
         if not name.startswith("pcjax"):
             run()
+    title = f"train step, {arch} {size}px, B = {b} originals ({4 * b} encoder images)"
+    return {"figure": "train", "arch": arch, "size": size, "batch": b, "first_call_s": compile_s,
+            **timed_rows(runs, reps, b, "originals/s", title)}  # fmt: skip
+
+
+def timed_rows(runs: dict, reps: int, items: int, unit: str, title: str) -> dict:
+    """Time `runs` both ways, print them and return {"rows" (alternating single steps), "steady_rows" (steady
+    blocks), "best" and "best_steady" (best_against_best of each), "load_before", "load_after"}."""
+    load_before = os.getloadavg()[0]
     times = alternate(runs, reps)
-    rows = pcjax_ratios(summarise(times, b, "torch eager", "originals/s"), times)
-    _print_rows(f"train step, {arch} {size}px, B = {b} originals ({4 * b} encoder images)", rows, load_before)
-    return {"figure": "train", "arch": arch, "size": size, "batch": b, "rows": rows, "first_call_s": compile_s,
+    rows = pcjax_ratios(summarise(times, items, "torch eager", unit), times)
+    _print_rows(f"{title}, single steps alternating", rows, load_before)
+    steady = steady_blocks(runs, reps)
+    steady_rows = pcjax_ratios(summarise(steady, items, "torch eager", unit), steady)
+    _print_rows(f"{title}, steady blocks (1 untimed + 3 timed steps per switch)", steady_rows, load_before)
+    best, best_steady = best_against_best(rows), best_against_best(steady_rows)
+    for label, b in (("alternating", best), ("steady", best_steady)):
+        print(f"  best against best ({label}): {b['pcjax']} / {b['torch']} = {b['ratio']:.2f}")
+    return {"rows": rows, "steady_rows": steady_rows, "best": best, "best_steady": best_steady,
             "load_before": load_before, "load_after": os.getloadavg()[0]}  # fmt: skip
 
 
@@ -146,33 +186,28 @@ def inference_figure(arch, size, b, reps) -> dict:
 
     models = w.torch_models(arch)
     trees = w.jax_trees(*models)
-    load_before = os.getloadavg()[0]
     runs = {}
     runs["pcjax"], first = w.jax_inference(arch, size, b, trees=trees)
-    for mode in ("eager", "channels_last", "jit.freeze"):
-        runs[f"torch {mode}"] = w.torch_inference(arch, size, b, mode=mode, models=w.torch_models(arch))
-    times = alternate(runs, reps)
-    rows = pcjax_ratios(summarise(times, b, "torch eager", "images/s"), times)
-    _print_rows(f"inference (eval, batch norm folded on the pcjax side), {arch} {size}px, B = {b}", rows, load_before)
-    return {"figure": "inference", "arch": arch, "size": size, "batch": b, "rows": rows, "first_call_s": first,
-            "load_before": load_before, "load_after": os.getloadavg()[0]}  # fmt: skip
+    for mode, bf16 in (("eager", False), ("channels_last", False), ("jit.freeze", False), ("channels_last", True),
+                       ("jit.freeze", True)):  # fmt: skip
+        name = f"torch {'bf16 ' if bf16 else ''}{mode}"
+        runs[name] = w.torch_inference(arch, size, b, mode=mode, bf16=bf16, models=w.torch_models(arch))
+    title = f"inference (eval, batch norm folded on the pcjax side), {arch} {size}px, B = {b}"
+    return {"figure": "inference", "arch": arch, "size": size, "batch": b, "first_call_s": first,
+            **timed_rows(runs, reps, b, "images/s", title)}  # fmt: skip
 
 
 def moco_figure(arch, size, b, queue, reps) -> dict:
     """pcjax's MoCo v2 step against the official step's semantics in PyTorch eager, same weights and views."""
     from benchmarks import workloads as w
 
-    load_before = os.getloadavg()[0]
     runs = {}
     runs["pcjax"], compile_s = w.jax_moco_step(arch, size, b, queue, module=w.moco_models(arch, queue))
     runs["torch eager"] = w.torch_moco_step(arch, size, b, queue, module=w.moco_models(arch, queue))
     runs["torch eager"]()  # warm-up
-    times = alternate(runs, reps)
-    rows = pcjax_ratios(summarise(times, b, "torch eager", "images/s"), times)
-    _print_rows(f"MoCo v2 step, {arch} {size}px, B = {b} images (2 views), queue {queue}", rows, load_before)
-    return {"figure": "moco", "arch": arch, "size": size, "batch": b, "queue": queue, "rows": rows,
-            "first_call_s": {"pcjax": compile_s}, "load_before": load_before,
-            "load_after": os.getloadavg()[0]}  # fmt: skip
+    title = f"MoCo v2 step, {arch} {size}px, B = {b} images (2 views), queue {queue}"
+    return {"figure": "moco", "arch": arch, "size": size, "batch": b, "queue": queue,
+            "first_call_s": {"pcjax": compile_s}, **timed_rows(runs, reps, b, "images/s", title)}  # fmt: skip
 
 
 def _probe(*args) -> dict:
@@ -281,6 +316,15 @@ def markdown(report: dict) -> str:
                         f"{pc['throughput']:.2f} {unit} | {r['throughput']:.2f} | "
                         f"{r['pcjax_ratio']:.2f} ({r['pcjax_ratio_min']:.2f}-{r['pcjax_ratio_max']:.2f}) |"
                     )
+            for key, label in (("best", "single steps alternating"), ("best_steady", "steady blocks")):
+                if key in fig:
+                    steady = {r["name"]: r for r in fig["rows" if key == "best" else "steady_rows"]}
+                    best = fig[key]
+                    lines.append(
+                        f"| {what} {fig['arch']} {fig['size']} px B={fig['batch']}: best against best, {label}: "
+                        f"{best['pcjax']} vs {best['torch']} | {steady[best['pcjax']]['throughput']:.2f} {unit} | "
+                        f"{steady[best['torch']]['throughput']:.2f} | {best['ratio']:.2f} |"
+                    )
         elif fig["figure"] == "compile":
             for kind in ("cold", "warm"):
                 if kind in fig:
@@ -318,7 +362,7 @@ def main(argv=None) -> int:
     clock = Timer()
     figs = report["figures"]
     if args.quick:
-        figs.append(train_figure("resnet50", 224, 2, reps))
+        figs.append(train_figure("resnet50", 224, 2, reps, extras=True))
         figs.append(inference_figure("resnet50", 224, 8, reps))
         figs.append(moco_figure("resnet50", 224, 2, 65536, reps))
         figs.append(compile_figure("resnet50", 224, 2, cold=False))

@@ -169,27 +169,34 @@ class _TorchPredictor:
         return Predictor().eval()
 
 
-def torch_inference(arch: str, size: int, b: int, *, mode: str = "eager", models=None):
-    """run() computes the head outputs of b crops: mode "eager" (NCHW), "channels_last" or "jit.freeze"."""
+def torch_inference(arch: str, size: int, b: int, *, mode: str = "eager", bf16: bool = False, models=None):
+    """run() computes the head outputs of b crops: mode "eager" (NCHW), "channels_last" or "jit.freeze" (NCHW);
+    bf16: under bf16 autocast (the trace too)."""
+    import contextlib
+    import copy
+
     import torch
 
     from reference.torch_recipe import torch_batch
 
     encoder, head = models if models is not None else torch_models(arch)
-    predictor = _TorchPredictor(encoder.eval(), head.eval())
+    # copies: the train workloads may share these modules; no gradients: autocast's trace needs that
+    encoder, head = (copy.deepcopy(m).eval().requires_grad_(False) for m in (encoder, head))
+    predictor = _TorchPredictor(encoder, head)
     x = torch_batch({"views": loader_batch(b, size)["original"][None], "angles": np.zeros((1, b, 3), np.float32),
                      "positive": np.zeros((1, 1, 1, 3), np.float32)})["views"]  # fmt: skip
+    autocast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if bf16 else contextlib.nullcontext
     if mode == "channels_last":
         predictor = predictor.to(memory_format=torch.channels_last)
         x = x.contiguous(memory_format=torch.channels_last)
-    elif mode == "jit.freeze":
-        with torch.no_grad():
+    if mode == "jit.freeze":
+        with torch.no_grad(), autocast():
             predictor = torch.jit.freeze(torch.jit.trace(predictor, x))
-    elif mode != "eager":
+    elif mode not in ("eager", "channels_last"):
         raise ValueError(f"unknown torch inference mode {mode!r}")
 
     def run():
-        with torch.inference_mode():
+        with torch.inference_mode(), autocast():
             predictor(x)
 
     for _ in range(2 if mode == "jit.freeze" else 1):  # the TorchScript executor optimises on its first calls

@@ -14,6 +14,20 @@ def test_alternate_interleaves_and_rotates_who_goes_first():
     assert {name: len(ts) for name, ts in times.items()} == {"a": 3, "b": 3, "c": 3}
 
 
+def test_steady_blocks_take_an_untimed_step_after_each_switch_then_timed_ones():
+    calls = []
+    runs = {name: (lambda name=name: calls.append(name)) for name in ("a", "b")}
+    times = suite.steady_blocks(runs, reps=2, steps=3)
+    assert calls == ["a"] * 4 + ["b"] * 4 + ["b"] * 4 + ["a"] * 4  # 1 untimed + 3 timed; who goes first rotates
+    assert {name: len(ts) for name, ts in times.items()} == {"a": 2, "b": 2}
+
+
+def test_best_against_best_compares_each_sides_fastest_row():
+    speeds = {"pcjax": 2.0, "pcjax bf16": 3.0, "torch eager": 1.0, "torch bf16 channels_last": 4.0}
+    rows = [{"name": name, "throughput": value} for name, value in speeds.items()]
+    assert suite.best_against_best(rows) == {"pcjax": "pcjax bf16", "torch": "torch bf16 channels_last", "ratio": 0.75}
+
+
 def test_summarise_pairs_each_repetition_with_the_reference():
     times = {"torch eager": [2.0, 4.0, 3.0], "pcjax": [1.0, 4.0, 1.0]}
     rows = {r["name"]: r for r in suite.summarise(times, items=8, reference="torch eager", unit="img/s")}
@@ -31,15 +45,20 @@ def _fake_report():
                "load_average_at_start": (0.1, 0.1, 0.1)}  # fmt: skip
     compile_fig = {"figure": "compile", "arch": "resnet50", "size": 224, "batch": 8,
                    "warm": {"trace_lower_s": 1.0, "compile_s": 0.5}}  # fmt: skip
-    train_fig = {"figure": "train", "arch": "resnet50", "size": 224, "batch": 8, "rows": rows}
+    train_fig = {"figure": "train", "arch": "resnet50", "size": 224, "batch": 8, "rows": rows, "steady_rows": rows,
+                 "best": suite.best_against_best(rows), "best_steady": suite.best_against_best(rows)}  # fmt: skip
     return {"machine": machine, "figures": [train_fig, compile_fig]}
 
 
 def test_markdown_table_has_a_row_per_torch_variant_with_pcjax_over_torch():
     table = suite.markdown(_fake_report())
     lines = [line for line in table.splitlines() if line.startswith("| train step")]
-    assert len(lines) == 2
-    eager, channels_last = lines
+    assert len(lines) == 4
+    eager, channels_last, best, best_steady = lines
+    # pcjax 8 / 1.1 s = 7.27 against torch channels_last 8 / 1.0 s = 8.00
+    assert best.endswith("best against best, single steps alternating: pcjax vs torch channels_last | "
+                         "7.27 originals/s | 8.00 | 0.91 |")  # fmt: skip
+    assert "best against best, steady blocks" in best_steady
     # paired per repetition: eager 1.5/1.0, 1.5/1.2, 1.6/1.1; channels_last 1.0/1.0, 1.1/1.2, 0.9/1.1
     assert eager.endswith(": torch eager | 7.27 originals/s | 5.33 | 1.45 (1.25-1.50) |")
     assert channels_last.endswith("| 0.92 (0.82-1.00) |") and "torch channels_last" in channels_last
@@ -78,6 +97,8 @@ def test_workloads_time_each_framework_on_the_same_weights_at_a_tiny_size():
     figures["inference"]["pcjax"], inference_first_s = workloads.jax_inference("resnet18", 32, 2, trees=trees)
     frozen = workloads.torch_inference("resnet18", 32, 2, mode="jit.freeze", models=models)
     figures["inference"]["torch jit.freeze"] = frozen
+    bf16 = workloads.torch_inference("resnet18", 32, 2, mode="jit.freeze", bf16=True, models=models)
+    figures["inference"]["torch bf16 jit.freeze"] = bf16
     assert all(np.isfinite(s) and s > 0 for s in (train_first_s, inference_first_s))
     for runs in figures.values():
         times = suite.alternate(runs, reps=2)
