@@ -26,12 +26,7 @@ from pcjax.protocols import EvaluateOptions
 
 def build_parser() -> argparse.ArgumentParser:
     """One option per EvaluateOptions field (pcjax.cli.add_field_options)."""
-    parser = cli.OneLineParser(
-        prog="python evaluate.py",
-        description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog=__doc__,
-    )
+    parser = cli.documented_parser("python evaluate.py", __doc__)
     cli.add_field_options(parser, EvaluateOptions, show_defaults=True)
     return parser
 

@@ -40,12 +40,7 @@ def _env_int(name):
 
 def build_parser() -> argparse.ArgumentParser:
     """Options: one per TrainConfig field (defaults left None: the recipe fills them), plus run control."""
-    parser = cli.OneLineParser(
-        prog="python train.py",
-        description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog=__doc__,
-    )
+    parser = cli.documented_parser("python train.py", __doc__)
     add = parser.add_argument
     add("--recipe", choices=sorted(configs.RECIPES), help="start from this preset (default: the paper's recipe)")
     add("--demo", action="store_true", help="the demo recipe (also what no arguments at all means)")

@@ -24,6 +24,14 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"error: {message} ({self.prog} --help lists the options)\n")
 
 
+def documented_parser(prog: str, doc: str) -> OneLineParser:
+    """A OneLineParser for a command whose docstring is `doc`: its first paragraph the description, the whole the
+    epilog of --help, shown as written."""
+    return OneLineParser(
+        prog=prog, description=doc.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter, epilog=doc
+    )
+
+
 def _option_type(check, name: str):
     """argparse type: text -> number, `check(number)` raising ValueError -> argparse's one-line error."""
 

@@ -28,12 +28,7 @@ from pcjax.pretrain.config import DEFAULTS, PretrainConfig
 
 def build_parser() -> argparse.ArgumentParser:
     """One option per PretrainConfig field (defaults left None: the dataclass fills them), plus run control."""
-    parser = cli.OneLineParser(
-        prog="python -m pcjax.pretrain",
-        description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog=__doc__,
-    )
+    parser = cli.documented_parser("python -m pcjax.pretrain", __doc__)
     cli.add_field_options(parser, PretrainConfig, show_defaults=True)
     parser.add_argument("--resume", action="store_true", help="continue from the newest checkpoint under --out")
     parser.add_argument("--overwrite", action="store_true", help="start afresh in a non-empty --out, deleting the run")
