@@ -90,3 +90,8 @@ def test_report_only_tabulates_the_finished_runs_and_names_the_missing_ones(tmp_
     assert not calls and list(table) == ["angle only"]
     text = (tmp_path / "ablation.md").read_text()
     assert "| angle only | 1 |" in text and "Not run yet (5 of 6 runs): angle + InfoNCE, seed 0;" in text
+
+
+def test_a_difference_of_one_pair_says_so_instead_of_a_standard_error():
+    assert ablation.difference_cell(0.0123, 0.0041, 3) == "+0.012 ± 0.004"
+    assert ablation.difference_cell(-0.102, float("nan"), 1) == "-0.102 (1 seed)"

@@ -110,6 +110,11 @@ def differences(results: dict, group: str, metric: str = "acc30", baseline: str 
     return out
 
 
+def difference_cell(mean: float, se: float, n: int) -> str:
+    """A paired difference for a table: "+0.012 ± 0.004", or "+0.012 (1 seed)" where one pair gives no SE."""
+    return f"{mean:+.3f} ± {se:.3f}" if n > 1 else f"{mean:+.3f} ({n} seed)"
+
+
 def markdown(table: dict, paper: dict, heading: str, results: dict | None = None) -> str:
     """The ablation table: Acc30 and MedErr per group (mean ± std over seeds), the Acc30 difference to the angle-only
     runs of the same seeds (± its standard error) on the last group, beside the paper's Table 5."""
@@ -134,8 +139,8 @@ def markdown(table: dict, paper: dict, heading: str, results: dict | None = None
             for metric, spec in (("acc30", ".3f"), ("mederr", ".1f")):
                 mean, std, _ = by_group.get(group, {}).get(metric, (float("nan"), float("nan"), 0))
                 cells.append(f"{mean:{spec}} ± {std:{spec}}")
-        mean, se, _ = diffs.get(variant, (float("nan"), float("nan"), 0))
-        cells.append("–" if variant == BASELINE else f"{mean:+.3f} ± {se:.3f}")
+        mean, se, n = diffs.get(variant, (float("nan"), float("nan"), 0))
+        cells.append("–" if variant == BASELINE else difference_cell(mean, se, n))
         row = paper.get(VARIANTS[variant][1] or "", [None] * len(columns))
         cells += ["–" if v is None else f"{v:g}" for v in row]
         lines.append(f"| {variant} | {seeds} | " + " | ".join(cells) + " |")

@@ -116,8 +116,8 @@ def markdown(table: dict, results: dict, reached: dict, paper: dict, heading: st
             for metric, spec in (("acc30", ".3f"), ("mederr", ".1f")):
                 mean, std, _ = by_group.get(group, {}).get(metric, (float("nan"), float("nan"), 0))
                 cells.append(f"{mean:{spec}} ± {std:{spec}}")
-        mean, se, _ = diffs.get(start, (float("nan"), float("nan"), 0))
-        cells.append("–" if start == BASELINE else f"{mean:+.3f} ± {se:.3f}")
+        mean, se, n = diffs.get(start, (float("nan"), float("nan"), 0))
+        cells.append("–" if start == BASELINE else ablation.difference_cell(mean, se, n))
         epoch, hit, runs = reach_summary(reached.get(start, []))
         cells.append(f"{epoch:.1f} ({hit} of {runs})" if hit else f"not reached (0 of {runs})")
         lines.append(f"| {start} | {seeds} | " + " | ".join(cells) + " |")
