@@ -172,8 +172,8 @@ def bar_plot(path: str, table: dict) -> None:
 
 def curves_plot(path: str, plan: list, names=VARIANTS) -> None:
     """Validation Acc30 (class mean) per epoch of every run of `plan` [(name, seed, TrainConfig)] so far, one colour
-    per name of `names`, one panel per evaluation group recorded every epoch (val_acc30_<group>; else all validation
-    classes) -> PNG."""
+    per name of `names`: one panel for all validation classes, one per evaluation group recorded every epoch
+    (val_acc30_<group>) -> PNG."""
     from pcjax.files import save_figure_png
     from pcjax.report import pyplot
     from pcjax.runlog import read_jsonl
@@ -186,7 +186,7 @@ def curves_plot(path: str, plan: list, names=VARIANTS) -> None:
     keys = sorted(
         {k for _, _, e in runs for r in e for k in r if k.startswith("val_acc30_") and k != "val_acc30_global"}
     )
-    keys = keys or ["val_acc30"]
+    keys = ["val_acc30", *keys]  # all validation classes (every run records it), then each group
     plt = pyplot()
     fig, axes = plt.subplots(1, len(keys), figsize=(7 * len(keys), 4.5), squeeze=False)
     colours = {name: f"C{k}" for k, name in enumerate(names)}
