@@ -1,8 +1,7 @@
 """reference.timing and reference.memory, the benchmarks' timer and resident-memory reader."""
 
+import mmap
 import time
-
-import numpy as np
 
 from reference.memory import rss_mib
 from reference.timing import Timer, fastest, median_seconds, repeat
@@ -40,8 +39,12 @@ def test_repeat_times_each_call_after_the_warmup():
 
 
 def test_resident_memory_grows_with_touched_memory_and_the_peak_keeps_it():
+    # A fresh anonymous mapping, every page then written: new resident pages however much memory the process
+    # already holds (a numpy array could reuse pages that malloc keeps resident after earlier tests, and not grow)
     before = rss_mib()
-    block = np.ones(64 * 2**20, np.uint8)  # 64 MiB, every page written
+    block = mmap.mmap(-1, 64 * 2**20)
+    for offset in range(0, len(block), mmap.PAGESIZE):
+        block[offset] = 1
     during = rss_mib()
     assert during - before > 48 and rss_mib(peak=True) >= during
-    del block
+    block.close()
