@@ -1,10 +1,11 @@
 """reference.timing and reference.memory, the benchmarks' timer and resident-memory reader."""
 
-import mmap
+import subprocess
+import sys
 import time
 
-from reference.memory import rss_mib
 from reference.timing import Timer, fastest, median_seconds, repeat
+from tests.support.cli_runs import REPO
 
 
 def test_timer_measures_wall_cpu_and_thread_time_of_its_block():
@@ -38,13 +39,21 @@ def test_repeat_times_each_call_after_the_warmup():
     assert 0.01 <= fastest(lambda: time.sleep(next(sleeps)), 3).wall_s < 0.03
 
 
+GROWTH = """
+import mmap
+from reference.memory import rss_mib
+before = rss_mib()
+block = mmap.mmap(-1, 64 * 2**20)
+for offset in range(0, len(block), mmap.PAGESIZE):
+    block[offset] = 1
+during = rss_mib()
+print(before, during, rss_mib(peak=True))
+"""
+
+
 def test_resident_memory_grows_with_touched_memory_and_the_peak_keeps_it():
-    # A fresh anonymous mapping, every page then written: new resident pages however much memory the process
-    # already holds (a numpy array could reuse pages that malloc keeps resident after earlier tests, and not grow)
-    before = rss_mib()
-    block = mmap.mmap(-1, 64 * 2**20)
-    for offset in range(0, len(block), mmap.PAGESIZE):
-        block[offset] = 1
-    during = rss_mib()
-    assert during - before > 48 and rss_mib(peak=True) >= during
-    block.close()
+    # In a fresh interpreter, on a fresh anonymous mapping whose every page is then written: a test worker that
+    # already holds gigabytes may have pages reclaimed meanwhile, and its RSS need not grow (seen once in CI)
+    done = subprocess.run([sys.executable, "-c", GROWTH], capture_output=True, text=True, cwd=REPO, check=True)
+    before, during, peak = map(float, done.stdout.split())
+    assert during - before > 48 and peak >= during
