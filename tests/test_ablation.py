@@ -95,3 +95,13 @@ def test_report_only_tabulates_the_finished_runs_and_names_the_missing_ones(tmp_
 def test_a_difference_of_one_pair_says_so_instead_of_a_standard_error():
     assert ablation.difference_cell(0.0123, 0.0041, 3) == "+0.012 ± 0.004"
     assert ablation.difference_cell(-0.102, float("nan"), 1) == "-0.102 (1 seed)"
+
+
+def test_differences_pair_runs_by_seed_when_some_are_not_finished():
+    run = lambda score: {"novel": {"acc30": score, "mederr": 10.0}}
+    # the baseline's seed 0 is not finished: only seed 1 pairs (0.7 - 0.4), never seed 0 with the baseline's seed 1
+    results = {"angle only": [None, run(0.4)], "angle + InfoNCE": [run(0.9), run(0.7)], "angle + PoseNCE sqrt": [None]}
+    mean, se, n = ablation.differences(results, "novel")["angle + InfoNCE"]
+    assert (mean, n) == (pytest.approx(0.3), 1) and np.isnan(se)
+    table = ablation.aggregate(results)
+    assert "angle + PoseNCE sqrt" not in table and table["angle only"]["novel"]["acc30"] == (0.4, 0.0, 1)

@@ -76,18 +76,21 @@ def run_results(config: configs.TrainConfig) -> dict:
 
 
 def groups_of(results: dict) -> list:
-    """The evaluation groups present in {variant: [per-seed results]}, in first-seen order."""
-    return list(dict.fromkeys(g for runs in results.values() for r in runs for g in r))
+    """The evaluation groups present in {variant: [per-seed results or None]}, in first-seen order."""
+    return list(dict.fromkeys(g for runs in results.values() for r in runs if r is not None for g in r))
 
 
 def aggregate(results: dict) -> dict:
-    """{variant: [per-seed results]} -> {variant: {group: {metric: (mean, std, n)}}} (std with ddof 1; 0 for n=1)."""
+    """{variant: [per-seed results, None for a run not finished]} -> {variant: {group: {metric: (mean, std, n)}}}
+    over the finished runs (std with ddof 1; 0 for n=1); a variant with none finished has no entry."""
     table = {}
     for variant, runs in results.items():
+        if all(r is None for r in runs):
+            continue
         table[variant] = {}
         for group in groups_of(results):
             for metric in ("acc30", "mederr"):
-                values = np.array([r[group][metric] for r in runs if group in r], np.float64)
+                values = np.array([r[group][metric] for r in runs if r is not None and group in r], np.float64)
                 if values.size:
                     std = float(values.std(ddof=1)) if values.size > 1 else 0.0
                     table[variant].setdefault(group, {})[metric] = (float(values.mean()), std, int(values.size))
@@ -101,7 +104,9 @@ def differences(results: dict, group: str, metric: str = "acc30", baseline: str 
     out = {}
     for variant, runs in results.items():
         pairs = [
-            r[group][metric] - b[group][metric] for r, b in zip(runs, base, strict=False) if group in r and group in b
+            r[group][metric] - b[group][metric]
+            for r, b in zip(runs, base, strict=False)
+            if r is not None and b is not None and group in r and group in b
         ]
         if variant != baseline and pairs:
             values = np.array(pairs, np.float64)
@@ -224,12 +229,13 @@ def train_unfinished(plan: list, say=print) -> None:
 
 
 def finished_results(plan: list) -> tuple:
-    """({name: [run_results of each finished run, in plan order]}, ["name, seed k" of each unfinished run])."""
+    """({name: [run_results of seed 0, 1, ... (None for a run not finished)]}, ["name, seed k" of each unfinished
+    run]). Position k is seed k, so that differences pair runs by seed."""
     results, missing = {}, []
     for name, seed, config in plan:
-        if is_finished(config):
-            results.setdefault(name, []).append(run_results(config))
-        else:
+        finished = is_finished(config)
+        results.setdefault(name, []).append(run_results(config) if finished else None)
+        if not finished:
             missing.append(f"{name}, seed {seed}")
     return results, missing
 
