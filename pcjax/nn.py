@@ -172,8 +172,10 @@ def batch_norm(params, state, x, *, train: bool, axis_name=None, momentum: float
     """torch BatchNorm1d/2d on the last axis of x: (N, C) or (N, H, W, C) -> same shape, new_state.
 
     Train mode normalises with the biased batch variance and updates the running variance with the unbiased one;
-    with `axis_name` the statistics are those of the global batch across pmap devices. Statistics in float32 (float64
-    for float64 inputs).
+    with `axis_name` the statistics are those of the global batch across pmap devices. Statistics and the
+    normalisation in float32 (float64 for float64 inputs), the result in x's dtype: for bfloat16 activations, as
+    torch's batch norm on bfloat16 inputs, and so the gradients of weight and bias are sums in float32 (in bfloat16
+    they drifted the bf16 step's gradient further from the float32 one than torch autocast's: tests/test_train_step.py).
     """
     weight, bias = params["weight"], params["bias"]
     if not train:
@@ -193,7 +195,8 @@ def batch_norm(params, state, x, *, train: bool, axis_name=None, momentum: float
         }
     scale = weight * jax.lax.rsqrt(var + eps)
     shift = bias - mean * scale
-    return (x * scale.astype(x.dtype) + shift.astype(x.dtype)), new_state
+    wide = jnp.promote_types(x.dtype, jnp.float32)
+    return (x.astype(wide) * scale + shift).astype(x.dtype), new_state
 
 
 def linear_init(key, in_features: int, out_features: int):
