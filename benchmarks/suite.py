@@ -277,9 +277,13 @@ def other_benchmarks(quick: bool) -> dict:
 
 
 def onednn_line(status: dict) -> str:
-    """ "convolutions through oneDNN 2.6.3" or why not (pcjax.onednn.status())."""
+    """ "float32 convolutions through oneDNN 2.6.3, ..." (and where bfloat16 ones run) or why not
+    (pcjax.onednn.status())."""
     if status["enabled"]:
-        return f"convolutions through oneDNN {status['version']}"
+        bf16 = (
+            f"bfloat16 too ({status['bf16_isa']})" if status.get("bf16_isa") else "bfloat16 on XLA (no native bf16 ISA)"
+        )
+        return f"float32 convolutions through oneDNN {status['version']}, {bf16}"
     return f"oneDNN not used ({status['reason']})"
 
 

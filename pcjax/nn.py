@@ -36,8 +36,9 @@ def conv_impl(kernel_hw, out_hw, backend: str | None = None, dtype=jnp.float32) 
 
     - "xla": lax.conv_general_dilated, the plain path (every non-CPU backend: cuDNN and friends);
     - "onednn": every float32 convolution on the CPU when pcjax.onednn's extension builds (oneDNN installed; the
-      PCJAX_ONEDNN setting): oneDNN's kernels, forward and both gradients (benchmarks/README.md compares them
-      with XLA's per ResNet convolution);
+      PCJAX_ONEDNN setting), and every bfloat16 one where the CPU also has AMX-BF16 or AVX512-BF16
+      (`onednn.runs`): oneDNN's kernels, forward and both gradients (benchmarks/README.md compares them with XLA's
+      per ResNet convolution);
     - without oneDNN, "dot": 1x1 kernels on the CPU, a strided slice then one matrix product
       (N·H'·W', C_in) @ (C_in, C_out): XLA's CPU dot kernels beat its convolution kernels on these (about half of
       ResNet-50's FLOPs);
@@ -46,7 +47,7 @@ def conv_impl(kernel_hw, out_hw, backend: str | None = None, dtype=jnp.float32) 
     backend = backend or jax.default_backend()
     if backend != "cpu":
         return "xla"
-    if jnp.dtype(dtype) == jnp.float32 and onednn.enabled():
+    if onednn.runs(dtype):
         return "onednn"
     if tuple(kernel_hw) == (1, 1):
         return "dot"
@@ -107,8 +108,9 @@ def _conv_patches(x, weight, stride: int, padding: int):
 def conv2d(x, weight, *, stride: int = 1, padding: int = 0, impl: str | None = None):
     """x: (N, H, W, C_in), weight: (kH, kW, C_in, C_out) -> (N, H', W', C_out); zero padding on each side as torch.
 
-    impl: one of CONV_IMPLS ("dot": 1x1 kernels only; "onednn": float32 only); None picks `conv_impl(...)` for the
-    default backend. All give the same values up to float rounding (tests/test_speed_paths.py, tests/test_onednn.py).
+    impl: one of CONV_IMPLS ("dot": 1x1 kernels only; "onednn": float32 or bfloat16); None picks `conv_impl(...)`
+    for the default backend. All give the same values up to float rounding (tests/test_speed_paths.py,
+    tests/test_onednn.py).
 
     "onednn" with a 1x1 kernel and stride > 1 hands oneDNN a unit-stride convolution of the strided pixels (whose
     gradient is then XLA's): oneDNN's own strided 1x1 weight gradient (its "reduce to unit stride" workspace) writes
@@ -122,8 +124,8 @@ def conv2d(x, weight, *, stride: int = 1, padding: int = 0, impl: str | None = N
         out_hw = conv_output_hw(x.shape[1:3], (kh, kw), stride=stride, padding=padding)
         impl = "xla" if x.size == 0 else conv_impl((kh, kw), out_hw, dtype=x.dtype)
     if impl == "onednn":
-        if x.dtype != jnp.float32:
-            raise ValueError(f"conv2d impl 'onednn' takes float32, not {x.dtype}")
+        if x.dtype not in onednn.DTYPES:
+            raise ValueError(f"conv2d impl 'onednn' takes float32 or bfloat16, not {x.dtype}")
         if (kh, kw) == (1, 1) and stride > 1:  # pcjax.onednn refuses these (see above)
             return onednn.conv2d(strided_pixels(x, stride, padding), weight, 1, 0)
         return onednn.conv2d(x, weight, stride, padding)

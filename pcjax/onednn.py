@@ -4,7 +4,8 @@ oneDNN is the library PyTorch runs its CPU convolutions on; benchmarks/README.md
 kernels against XLA's on ResNet-50's convolutions. Where oneDNN is installed, pcjax compiles `onednn_conv.cc` (three
 XLA FFI handlers: forward, backward-data, backward-weights) with the system C++ compiler against jaxlib's FFI
 headers, once, into `$XDG_CACHE_HOME/pcjax/onednn/` (else ~/.cache/pcjax/onednn; a few seconds), and
-`pcjax.nn.conv2d` sends float32 convolutions on the CPU there.
+`pcjax.nn.conv2d` sends float32 convolutions on the CPU there, and bfloat16 ones where the CPU has a native bfloat16
+instruction set (AMX-BF16 or AVX512-BF16; `runs`).
 
 Settings, read once per process:
 - PCJAX_ONEDNN: "auto" (the default: use oneDNN when it builds and loads, else XLA's kernels, and `status()` says
@@ -30,6 +31,7 @@ from importlib import resources
 import jax
 import numpy as np
 
+from pcjax import platform
 from pcjax.conv_geometry import conv_output_hw
 
 ENV_MODE = "PCJAX_ONEDNN"
@@ -41,6 +43,8 @@ _HANDLERS = {
     "backward_weights": "PcjaxConvBackwardWeights",
 }
 _TARGET_PREFIX = "pcjax_onednn_conv_"
+DTYPES = (np.dtype(np.float32), np.dtype(jax.numpy.bfloat16))
+BF16_ISAS = ("amx_bf16", "avx512_bf16")  # /proc/cpuinfo's names, in oneDNN's order of preference
 _OFF, _ON = ("0", "off", "false", "no"), ("1", "on", "true", "yes", "required")
 
 
@@ -132,38 +136,64 @@ def _load() -> tuple[int, str]:
 
 
 @functools.cache
+def bf16_isa() -> str | None:
+    """The CPU's native bfloat16 instruction set, one of BF16_ISAS as /proc/cpuinfo names it, else None. Without one,
+    oneDNN still runs bfloat16 convolutions (emulated on AVX-512) but slower than its float32 ones (2-3x on
+    ResNet-50's layers here: benchmarks/README.md), so nn.conv2d sends them to XLA instead."""
+    flags = platform.cpu_info()["flags"]
+    return next((isa for isa in BF16_ISAS if isa in flags), None)
+
+
+@functools.cache
 def status() -> dict:
-    """{"mode", "enabled", "version" ("2.6.3"), "library" (path), "reason" (why not enabled, else None)}. Building
-    happens here, on the first call, unless the mode is off."""
-    chosen = mode()
+    """{"mode", "enabled", "version" ("2.6.3"), "library" (path), "reason" (why not enabled, else None),
+    "bf16_isa" (see bf16_isa), "dtypes" (the activation dtypes nn.conv2d sends here, by name)}. Building happens
+    here, on the first call, unless the mode is off."""
+    chosen, isa = mode(), bf16_isa()
+    off = {"mode": chosen, "enabled": False, "version": None, "library": None, "bf16_isa": isa, "dtypes": ()}
     if chosen == "off":
-        return {"mode": chosen, "enabled": False, "version": None, "library": None, "reason": f"{ENV_MODE}=off"}
+        return {**off, "reason": f"{ENV_MODE}=off"}
     try:
         version, path = _load()
     except OneDNNUnavailable as e:
         if chosen == "on":
             raise
-        return {"mode": chosen, "enabled": False, "version": None, "library": None, "reason": str(e)}
+        return {**off, "reason": str(e)}
     text = f"{version // 10000}.{version // 100 % 100}.{version % 100}"
-    return {"mode": chosen, "enabled": True, "version": text, "library": path, "reason": None}
+    dtypes = ("float32", "bfloat16") if isa else ("float32",)
+    return {**off, "enabled": True, "version": text, "library": path, "reason": None, "dtypes": dtypes}
 
 
 def enabled() -> bool:
     return status()["enabled"]
 
 
+def runs(dtype) -> bool:
+    """Whether nn.conv2d sends convolutions with this activation dtype here: float32 when the extension is enabled,
+    bfloat16 when the CPU also has a native bfloat16 instruction set (bf16_isa)."""
+    dtype = np.dtype(dtype)
+    if dtype not in DTYPES or not enabled():
+        return False
+    return dtype == np.float32 or bf16_isa() is not None
+
+
 def _call(name: str, out_shape, a, b, stride: int, padding: int):
+    if a.dtype not in DTYPES or b.dtype != a.dtype:
+        raise TypeError(
+            f"pcjax.onednn {name}: operands {a.dtype} and {b.dtype}; expected both float32 or both bfloat16"
+        )
     target = _TARGET_PREFIX + name
-    result = jax.ShapeDtypeStruct(out_shape, np.float32)
+    result = jax.ShapeDtypeStruct(out_shape, a.dtype)
     call = jax.ffi.ffi_call(target, result, vmap_method="sequential")
     return call(a, b, stride=np.int64(stride), padding=np.int64(padding))
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
 def conv2d(x, w, stride: int, padding: int):
-    """x (N, H, W, C_in) float32, w (kH, kW, C_in, C_out) float32 -> (N, H', W', C_out), as nn.conv2d, through the
-    handlers. They refuse a 1x1 kernel with stride > 1 (oneDNN issue #6035): nn.conv2d sends those as unit-stride
-    convolutions of the strided pixels."""
+    """x (N, H, W, C_in), w (kH, kW, C_in, C_out), both float32 or both bfloat16 -> (N, H', W', C_out) of that type,
+    as nn.conv2d, through the handlers (bfloat16: float32 accumulation inside oneDNN, every result rounded to bfloat16,
+    the gradients too, as torch's CPU autocast). They refuse a 1x1 kernel with stride > 1 (oneDNN issue #6035):
+    nn.conv2d sends those as unit-stride convolutions of the strided pixels."""
     _load()
     ho, wo = conv_output_hw(x.shape[1:3], w.shape[:2], stride=stride, padding=padding)
     return _call("forward", (x.shape[0], ho, wo, w.shape[3]), x, w, stride, padding)

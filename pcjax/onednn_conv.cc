@@ -1,7 +1,9 @@
 // 2-D convolution forward, backward-data and backward-weights through oneDNN, as XLA FFI handlers for the CPU.
 //
 // Built by pcjax.onednn on first use (g++ -shared against jaxlib's FFI headers and -ldnnl); nothing else includes it.
-// Layouts as pcjax.nn: activations NHWC, kernels HWIO, float32; symmetric zero padding and one stride for both axes.
+// Layouts as pcjax.nn: activations NHWC, kernels HWIO; symmetric zero padding and one stride for both axes. Every
+// operand of one call has one type, float32 or bfloat16; bfloat16 calls accumulate in float32 inside oneDNN and round
+// the result to bfloat16 (the weight gradient too), as torch's CPU autocast does.
 // Activations stay NHWC (no reorder); the kernel is reordered to whatever layout oneDNN picks for the shape (and the
 // weight gradient back to HWIO). Primitives are built once per (kind, shapes, stride, padding) and kept.
 //
@@ -25,7 +27,6 @@
 namespace ffi = xla::ffi;
 using dnnl::memory;
 using Tag = dnnl::memory::format_tag;
-constexpr auto kF32 = dnnl::memory::data_type::f32;
 
 namespace {
 
@@ -34,18 +35,25 @@ dnnl::engine& Engine() {
   return engine;
 }
 
-// oneDNN's logical dimensions of one convolution: src/dst N,C,H,W; weights O,I,H,W.
+// oneDNN's logical dimensions of one convolution: src/dst N,C,H,W; weights O,I,H,W; and the operands' one type.
 struct Geometry {
   memory::dims src, weights, dst, strides, padding;
+  memory::data_type type;
 };
 
 ffi::Unexpected<ffi::Error> Invalid(const char* message) {
   return ffi::Unexpected<ffi::Error>(ffi::Error::InvalidArgument(std::string("pcjax onednn conv: ") + message));
 }
 
-// x (N, H, W, C_in), w (kH, kW, C_in, C_out), y (N, H', W', C_out) in pcjax's order; checks they fit together.
-ffi::ErrorOr<Geometry> MakeGeometry(ffi::Span<const int64_t> x, ffi::Span<const int64_t> w, ffi::Span<const int64_t> y,
+// x (N, H, W, C_in), w (kH, kW, C_in, C_out), y (N, H', W', C_out) in pcjax's order; checks they fit together and
+// share one type, float32 or bfloat16.
+ffi::ErrorOr<Geometry> MakeGeometry(const ffi::AnyBuffer& xb, const ffi::AnyBuffer& wb, const ffi::AnyBuffer& yb,
                                     int64_t stride, int64_t padding) {
+  const auto type = xb.element_type();
+  if (wb.element_type() != type || yb.element_type() != type)
+    return Invalid("operands must share one type (float32 or bfloat16)");
+  if (type != ffi::DataType::F32 && type != ffi::DataType::BF16) return Invalid("operands must be float32 or bfloat16");
+  auto x = xb.dimensions(), w = wb.dimensions(), y = yb.dimensions();
   if (x.size() != 4 || w.size() != 4 || y.size() != 4)
     return Invalid("operands must be rank 4 (NHWC, HWIO, NHWC)");
   if (stride < 1 || padding < 0) return Invalid("stride >= 1, padding >= 0");
@@ -60,13 +68,16 @@ ffi::ErrorOr<Geometry> MakeGeometry(ffi::Span<const int64_t> x, ffi::Span<const 
   }
   if (x[0] != y[0] || x[3] != w[2] || w[3] != y[3])
     return Invalid("batch or channel sizes do not match");
+  const auto dnnl_type = type == ffi::DataType::F32 ? memory::data_type::f32 : memory::data_type::bf16;
   return Geometry{{x[0], x[3], x[1], x[2]}, {w[3], w[2], w[0], w[1]}, {y[0], y[3], y[1], y[2]}, {stride, stride},
-                  {padding, padding}};
+                  {padding, padding}, dnnl_type};
 }
 
-memory::desc Activations(const memory::dims& dims) { return memory::desc(dims, kF32, Tag::nhwc); }
-memory::desc AnyWeights(const Geometry& g) { return memory::desc(g.weights, kF32, Tag::any); }
-memory::desc HwioWeights(const Geometry& g) { return memory::desc(g.weights, kF32, Tag::hwio); }
+memory::desc Activations(const Geometry& g, const memory::dims& dims) {
+  return memory::desc(dims, g.type, Tag::nhwc);
+}
+memory::desc AnyWeights(const Geometry& g) { return memory::desc(g.weights, g.type, Tag::any); }
+memory::desc HwioWeights(const Geometry& g) { return memory::desc(g.weights, g.type, Tag::hwio); }
 
 // Every primitive here takes a user scratchpad (see the top of the file).
 dnnl::primitive_attr UserScratchpad() {
@@ -80,10 +91,10 @@ dnnl::convolution_forward::primitive_desc ForwardPd(const Geometry& g) {
   const auto prop = dnnl::prop_kind::forward_training;
   const auto algo = dnnl::algorithm::convolution_direct;
 #if DNNL_VERSION_MAJOR >= 3
-  return {Engine(),  prop,      algo,     Activations(g.src), AnyWeights(g), Activations(g.dst), g.strides,
+  return {Engine(),  prop,      algo,     Activations(g, g.src), AnyWeights(g), Activations(g, g.dst), g.strides,
           g.padding, g.padding, UserScratchpad()};
 #else
-  dnnl::convolution_forward::desc d(prop, algo, Activations(g.src), AnyWeights(g), Activations(g.dst), g.strides,
+  dnnl::convolution_forward::desc d(prop, algo, Activations(g, g.src), AnyWeights(g), Activations(g, g.dst), g.strides,
                                     g.padding, g.padding);
   return {d, UserScratchpad(), Engine()};
 #endif
@@ -94,10 +105,10 @@ template <typename Primitive>
 typename Primitive::primitive_desc BackwardPd(const Geometry& g) {
   const auto algo = dnnl::algorithm::convolution_direct;
 #if DNNL_VERSION_MAJOR >= 3
-  return {Engine(),  algo,         Activations(g.src), AnyWeights(g),   Activations(g.dst), g.strides, g.padding,
+  return {Engine(),  algo,         Activations(g, g.src), AnyWeights(g),   Activations(g, g.dst), g.strides, g.padding,
           g.padding, ForwardPd(g), UserScratchpad()};
 #else
-  typename Primitive::desc d(algo, Activations(g.src), AnyWeights(g), Activations(g.dst), g.strides, g.padding,
+  typename Primitive::desc d(algo, Activations(g, g.src), AnyWeights(g), Activations(g, g.dst), g.strides, g.padding,
                              g.padding);
   return {d, UserScratchpad(), Engine(), ForwardPd(g)};
 #endif
@@ -137,10 +148,10 @@ std::shared_ptr<Compiled> Build(const Pd& pd, const memory::desc& weights, const
 
 // The cached primitive for (kind, g), built on first use. Only called inside Run, under its lock.
 std::shared_ptr<Compiled> Lookup(Kind kind, const Geometry& g) {
-  static std::map<std::array<int64_t, 12>, std::shared_ptr<Compiled>> cache;
-  std::array<int64_t, 12> key{static_cast<int64_t>(kind), g.src[0], g.src[1], g.src[2], g.src[3], g.dst[1],
-                              g.dst[2],                   g.dst[3], g.weights[2], g.weights[3], g.strides[0],
-                              g.padding[0]};
+  static std::map<std::array<int64_t, 13>, std::shared_ptr<Compiled>> cache;
+  std::array<int64_t, 13> key{static_cast<int64_t>(kind), g.src[0],     g.src[1],     g.src[2],     g.src[3],
+                              g.dst[1],                   g.dst[2],     g.dst[3],     g.weights[2], g.weights[3],
+                              g.strides[0],               g.padding[0], static_cast<int64_t>(g.type)};
   auto found = cache.find(key);
   if (found != cache.end()) return found->second;
   std::shared_ptr<Compiled> c;
@@ -208,20 +219,21 @@ void ReorderWeights(Compiled& c, const memory& from, const memory& to, void* scr
 }
 
 // The kernel `w` (HWIO) in the layout `c` wants: `w` itself, or a reordered copy in c.kernel.
-memory KernelFor(Compiled& c, const Geometry& g, float* w, void* scratchpad, dnnl::stream& stream) {
+memory KernelFor(Compiled& c, const Geometry& g, void* w, void* scratchpad, dnnl::stream& stream) {
   memory hwio(HwioWeights(g), Engine(), w);
   if (!c.needs_reorder) return hwio;
   ReorderWeights(c, hwio, c.kernel, scratchpad, stream);
   return c.kernel;
 }
 
-ffi::Error Forward(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w, ffi::ResultBuffer<ffi::F32> y, int64_t stride,
+ffi::Error Forward(const ffi::AnyBuffer& x, const ffi::AnyBuffer& w, ffi::Result<ffi::AnyBuffer> y, int64_t stride,
                    int64_t padding) {
-  auto g = MakeGeometry(x.dimensions(), w.dimensions(), y->dimensions(), stride, padding);
+  auto g = MakeGeometry(x, w, *y, stride, padding);
   if (g.has_error()) return g.error();
   return Run(Kind::kForward, *g, [&](Compiled& c, void* scratchpad, dnnl::stream& stream) {
-    memory kernel = KernelFor(c, *g, w.typed_data(), scratchpad, stream);
-    memory src(Activations(g->src), Engine(), x.typed_data()), dst(Activations(g->dst), Engine(), y->typed_data());
+    memory kernel = KernelFor(c, *g, w.untyped_data(), scratchpad, stream);
+    memory src(Activations(*g, g->src), Engine(), x.untyped_data());
+    memory dst(Activations(*g, g->dst), Engine(), y->untyped_data());
     memory scratch(c.conv_scratchpad, Engine(), scratchpad);
     c.conv.execute(stream, {{DNNL_ARG_SRC, src},
                              {DNNL_ARG_WEIGHTS, kernel},
@@ -230,14 +242,14 @@ ffi::Error Forward(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w, ffi::Result
   });
 }
 
-ffi::Error BackwardData(ffi::Buffer<ffi::F32> dy, ffi::Buffer<ffi::F32> w, ffi::ResultBuffer<ffi::F32> dx,
+ffi::Error BackwardData(const ffi::AnyBuffer& dy, const ffi::AnyBuffer& w, ffi::Result<ffi::AnyBuffer> dx,
                         int64_t stride, int64_t padding) {
-  auto g = MakeGeometry(dx->dimensions(), w.dimensions(), dy.dimensions(), stride, padding);
+  auto g = MakeGeometry(*dx, w, dy, stride, padding);
   if (g.has_error()) return g.error();
   return Run(Kind::kBackwardData, *g, [&](Compiled& c, void* scratchpad, dnnl::stream& stream) {
-    memory kernel = KernelFor(c, *g, w.typed_data(), scratchpad, stream);
-    memory diff_dst(Activations(g->dst), Engine(), dy.typed_data());
-    memory diff_src(Activations(g->src), Engine(), dx->typed_data());
+    memory kernel = KernelFor(c, *g, w.untyped_data(), scratchpad, stream);
+    memory diff_dst(Activations(*g, g->dst), Engine(), dy.untyped_data());
+    memory diff_src(Activations(*g, g->src), Engine(), dx->untyped_data());
     memory scratch(c.conv_scratchpad, Engine(), scratchpad);
     c.conv.execute(stream, {{DNNL_ARG_DIFF_DST, diff_dst},
                              {DNNL_ARG_WEIGHTS, kernel},
@@ -246,14 +258,15 @@ ffi::Error BackwardData(ffi::Buffer<ffi::F32> dy, ffi::Buffer<ffi::F32> w, ffi::
   });
 }
 
-ffi::Error BackwardWeights(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> dy, ffi::ResultBuffer<ffi::F32> dw,
+ffi::Error BackwardWeights(const ffi::AnyBuffer& x, const ffi::AnyBuffer& dy, ffi::Result<ffi::AnyBuffer> dw,
                            int64_t stride, int64_t padding) {
-  auto g = MakeGeometry(x.dimensions(), dw->dimensions(), dy.dimensions(), stride, padding);
+  auto g = MakeGeometry(x, *dw, dy, stride, padding);
   if (g.has_error()) return g.error();
   return Run(Kind::kBackwardWeights, *g, [&](Compiled& c, void* scratchpad, dnnl::stream& stream) {
-    memory hwio(HwioWeights(*g), Engine(), dw->typed_data());
+    memory hwio(HwioWeights(*g), Engine(), dw->untyped_data());
     memory diff_weights = c.needs_reorder ? c.kernel : hwio;
-    memory src(Activations(g->src), Engine(), x.typed_data()), diff_dst(Activations(g->dst), Engine(), dy.typed_data());
+    memory src(Activations(*g, g->src), Engine(), x.untyped_data());
+    memory diff_dst(Activations(*g, g->dst), Engine(), dy.untyped_data());
     memory scratch(c.conv_scratchpad, Engine(), scratchpad);
     c.conv.execute(stream, {{DNNL_ARG_SRC, src},
                              {DNNL_ARG_DIFF_DST, diff_dst},
@@ -267,9 +280,9 @@ ffi::Error BackwardWeights(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> dy, ff
 
 #define PCJAX_CONV_BINDING              \
   ffi::Ffi::Bind()                      \
-      .Arg<ffi::Buffer<ffi::F32>>()     \
-      .Arg<ffi::Buffer<ffi::F32>>()     \
-      .Ret<ffi::Buffer<ffi::F32>>()     \
+      .Arg<ffi::AnyBuffer>()            \
+      .Arg<ffi::AnyBuffer>()            \
+      .Ret<ffi::AnyBuffer>()            \
       .Attr<int64_t>("stride")          \
       .Attr<int64_t>("padding")
 

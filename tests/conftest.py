@@ -50,7 +50,8 @@ def pytest_terminal_summary(terminalreporter):
         terminalreporter.write_line(f"oneDNN: required but unavailable: {error}", red=True)
         return
     if status["enabled"]:
-        terminalreporter.write_line(f"oneDNN: {status['version']} ({status['library']})")
+        dtypes = " and ".join(status["dtypes"])
+        terminalreporter.write_line(f"oneDNN: {status['version']} ({status['library']}), {dtypes} convolutions")
         return
     skipped = [r for r in terminalreporter.stats.get("skipped", []) if ONEDNN_SKIP_PREFIX in str(r.longrepr)]
     terminalreporter.write_line(

@@ -41,7 +41,7 @@ def _fake_report():
     rows = suite.pcjax_ratios(suite.summarise(times, 8, "torch eager", "originals/s"), times)
     machine = {"date": "2026-12-13", "cpu": {"model": "Test CPU", "cores": 2, "flags": ["avx2"]}, "jax": "0",
                "torch": "0", "torch_threads": 2, "pcjax_settings": {"XLA_FLAGS": None},
-               "onednn": {"enabled": True, "version": "2.6.3", "reason": None},
+               "onednn": {"enabled": True, "version": "2.6.3", "reason": None, "bf16_isa": None},
                "load_average_at_start": (0.1, 0.1, 0.1)}  # fmt: skip
     compile_fig = {"figure": "compile", "arch": "resnet50", "size": 224, "batch": 8,
                    "warm": {"trace_lower_s": 1.0, "compile_s": 0.5}}  # fmt: skip
@@ -63,7 +63,11 @@ def test_markdown_table_has_a_row_per_torch_variant_with_pcjax_over_torch():
     assert eager.endswith(": torch eager | 7.27 originals/s | 5.33 | 1.45 (1.25-1.50) |")
     assert channels_last.endswith("| 0.92 (0.82-1.00) |") and "torch channels_last" in channels_last
     assert "| compile train step resnet50 224 px B=8, warm cache | 1.5 s" in table
-    assert "Test CPU, 2 cores (avx2)" in table and "convolutions through oneDNN 2.6.3" in table
+    assert "Test CPU, 2 cores (avx2)" in table
+    assert "float32 convolutions through oneDNN 2.6.3, bfloat16 on XLA (no native bf16 ISA)" in table
+    report = _fake_report()
+    report["machine"]["onednn"]["bf16_isa"] = "amx_bf16"
+    assert "float32 convolutions through oneDNN 2.6.3, bfloat16 too (amx_bf16)" in suite.markdown(report)
     report = _fake_report()
     report["machine"]["onednn"] = {"enabled": False, "version": None, "reason": "PCJAX_ONEDNN=off"}
     assert "oneDNN not used (PCJAX_ONEDNN=off)" in suite.markdown(report)
@@ -72,7 +76,7 @@ def test_markdown_table_has_a_row_per_torch_variant_with_pcjax_over_torch():
 def test_machine_report_has_what_the_table_reads():
     m = suite.machine()
     assert {"date", "cpu", "jax", "torch", "pcjax_settings", "onednn", "load_average_at_start"} <= set(m)
-    assert suite.onednn_line(m["onednn"]).startswith(("convolutions through oneDNN", "oneDNN not used"))
+    assert suite.onednn_line(m["onednn"]).startswith(("float32 convolutions through oneDNN", "oneDNN not used"))
 
 
 @pytest.mark.slow

@@ -105,6 +105,64 @@ def test_vmap_over_an_extra_batch_axis_equals_the_plain_convolution():
     assert_close(conv("onednn"), conv("xla"), 1e-5)
 
 
+# bfloat16 keeps 8 significant bits: rounding to nearest moves a value by at most 2^-8 of itself. Both sides see the
+# same bf16-rounded operands, so what differs is the one rounding of oneDNN's float32 result, plus float32
+# summation order (1e-4 of the largest magnitude covers it, as for the float32 paths).
+BF16_RTOL, BF16_ATOL = 2.0**-8, 1e-4
+
+
+@needs_onednn
+@pytest.mark.parametrize(
+    ("n", "hw", "c_in", "c_out", "kernel", "stride", "padding"),
+    [(2, 9, 16, 32, 3, 1, 1), (2, 12, 32, 16, 3, 2, 1), (2, 15, 3, 16, 7, 2, 3), (3, 6, 24, 40, 1, 1, 0)],
+)
+def test_bfloat16_convolutions_equal_the_float32_one_on_the_same_operands(n, hw, c_in, c_out, kernel, stride, padding):
+    """Forward, backward-data and backward-weights in bfloat16 (float32 accumulation, bfloat16 results, as torch's
+    CPU autocast) against XLA's float32 convolution and its VJP on the bfloat16 operands widened to float32: each
+    element within one bfloat16 rounding of the float32 value."""
+    rng = np.random.default_rng(1000 + hw + c_in)
+    x = _random(rng, n, hw, hw, c_in).astype(jnp.bfloat16)
+    w = (_random(rng, kernel, kernel, c_in, c_out) / np.sqrt(kernel * kernel * c_in)).astype(jnp.bfloat16)
+    y16, vjp16 = jax.vjp(lambda x, w: onednn.conv2d(x, w, stride, padding), x, w)
+    dy = _random(rng, *y16.shape).astype(jnp.bfloat16)
+    got = (y16, *vjp16(dy))
+    wide = lambda a: a.astype(jnp.float32)
+    y32, vjp32 = jax.vjp(lambda x, w: nn.conv2d(x, w, stride=stride, padding=padding, impl="xla"), wide(x), wide(w))
+    want = (y32, *vjp32(wide(dy)))
+    for name, g, ref in zip(("output", "input gradient", "kernel gradient"), got, want, strict=True):
+        assert g.dtype == jnp.bfloat16, name
+        g, ref = np.asarray(g, np.float64), np.asarray(ref, np.float64)
+        scale = float(np.abs(ref).max())
+        np.testing.assert_allclose(g, ref, rtol=BF16_RTOL, atol=BF16_ATOL * scale, err_msg=name)
+
+
+@needs_onednn
+def test_the_handlers_refuse_mixed_or_unsupported_types():
+    x, w = jnp.ones((1, 8, 8, 4)), jnp.ones((3, 3, 4, 6), jnp.bfloat16)
+    with pytest.raises(TypeError, match="float32 and bfloat16; expected both float32 or both bfloat16"):
+        onednn.conv2d(x, w, 1, 1)
+    with pytest.raises(TypeError, match="float16"):
+        onednn.conv2d(x.astype(jnp.float16), w.astype(jnp.float16), 1, 1)
+
+
+def test_bfloat16_goes_to_onednn_only_with_a_native_bfloat16_instruction_set(monkeypatch):
+    """Emulated bfloat16 (AVX-512 without AVX512-BF16) is slower than oneDNN's float32 (benchmarks/README.md), so
+    nn.conv2d keeps bfloat16 on XLA's kernels there; the choice reads the CPU's flags, not a timing."""
+    monkeypatch.setattr(onednn, "enabled", lambda: True)
+    for flags, isa in ((["avx512f", "amx_bf16", "avx512_bf16"], "amx_bf16"), (["avx512_bf16"], "avx512_bf16")):
+        monkeypatch.setattr(onednn.platform, "cpu_info", lambda flags=flags: {"flags": flags})
+        assert onednn.bf16_isa.__wrapped__() == isa
+    monkeypatch.setattr(onednn.platform, "cpu_info", lambda: {"flags": ["avx2", "avx512f"]})
+    assert onednn.bf16_isa.__wrapped__() is None
+    for isa, impl in (("avx512_bf16", "onednn"), (None, "xla")):
+        monkeypatch.setattr(onednn, "bf16_isa", lambda isa=isa: isa)
+        assert onednn.runs(jnp.float32) and onednn.runs(jnp.bfloat16) == (isa is not None)
+        assert nn.conv_impl((3, 3), (56, 56), "cpu", jnp.bfloat16) == impl
+        assert not onednn.runs(jnp.float16)
+    monkeypatch.setattr(onednn, "enabled", lambda: False)
+    assert not onednn.runs(jnp.float32) and not onednn.runs(jnp.bfloat16)
+
+
 @needs_onednn
 def test_the_handlers_refuse_shapes_that_do_not_fit_together():
     x, w = jnp.ones((1, 8, 8, 4)), jnp.ones((3, 3, 4, 6))

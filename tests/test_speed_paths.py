@@ -138,12 +138,13 @@ def test_conv_impl_is_chosen_by_the_backend(monkeypatch):
     monkeypatch.setattr(onednn, "enabled", lambda: True)
     for k, hw in (((1, 1), (56, 56)), ((3, 3), (56, 56)), ((3, 3), (2, 2)), ((7, 7), (112, 112))):
         assert nn.conv_impl(k, hw, "cpu") == "onednn"
-        assert nn.conv_impl(k, hw, "cpu", jnp.bfloat16) != "onednn"
+        assert nn.conv_impl(k, hw, "cpu", jnp.float16) != "onednn"
+    monkeypatch.setattr(onednn, "bf16_isa", lambda: None)  # bfloat16 on oneDNN: tests/test_onednn.py
     assert nn.conv_impl((1, 1), (56, 56), "cpu", jnp.bfloat16) == "dot"
     for backend in ("gpu", "cuda", "rocm", "tpu"):
         assert nn.conv_impl((3, 3), (56, 56), backend) == "xla"
-    with pytest.raises(ValueError, match="float32"):
-        nn.conv2d(jnp.ones((1, 4, 4, 2), jnp.bfloat16), jnp.ones((3, 3, 2, 2)), impl="onednn")
+    with pytest.raises(ValueError, match="float32 or bfloat16, not float16"):
+        nn.conv2d(jnp.ones((1, 4, 4, 2), jnp.float16), jnp.ones((3, 3, 2, 2)), impl="onednn")
     monkeypatch.setattr(onednn, "enabled", lambda: False)
     assert nn.conv_impl((1, 1), (56, 56), "cpu") == "dot"
     assert nn.conv_impl((3, 3), (56, 56), "cpu") == "xla"
