@@ -91,16 +91,24 @@ def torch_batch(batch, device="cpu"):
     }
 
 
-def torch_step(encoder, head, optimizers, batch, *, kappa=1.0, tau=0.5, frozen=False):
-    """One reference step on a `torch_batch`; returns (loss, acc30, total gradient norm)."""
+def torch_step(encoder, head, optimizers, batch, *, kappa=1.0, tau=0.5, frozen=False, bf16=False):
+    """One reference step on a `torch_batch`; returns (loss, acc30, total gradient norm). bf16: the encoder and head
+    run under torch's CPU bfloat16 autocast, their outputs widened to float32 before the losses (as pcjax's
+    precision "bf16" does); the gradients stay on the parameters' .grad."""
     angles, b = batch["angles"], batch["positive"].shape[0]
     encoder.train(not frozen)
     head.train()
-    feats = encoder.features(batch["views"])
-    outputs = head(feats)
+
+    def network(forward, images):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            out = forward(images)
+        return out.float() if torch.is_tensor(out) else {k: v.float() for k, v in out.items()}
+
+    feats = network(encoder.features, batch["views"])
+    outputs = network(head, feats)
     loss = torch_angle_loss(outputs, angles)
     if kappa:
-        feats_pos = encoder.features(batch["positive"])
+        feats_pos = network(encoder.features, batch["positive"])
         loss = loss + kappa * torch_pose_nce(feats[:b], feats_pos, angles[:b], tau)
     for opt in optimizers:
         opt.zero_grad()

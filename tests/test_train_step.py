@@ -10,11 +10,12 @@ import optax
 import pytest
 import torch
 
-from pcjax import model
+from pcjax import model, onednn
 from pcjax import train_step as ts
 from pcjax.data import loader
 from reference.torch_models import random_head, random_resnet
 from reference.torch_recipe import torch_batch, torch_step, torch_trees
+from tests.support.conv_checks import needs_onednn
 
 ARCH, SIZE, B = "resnet18", 32, 4
 LR, LR_FEAT = 1e-3, 5e-4
@@ -294,10 +295,13 @@ def test_bf16_runs_the_network_in_bf16_and_keeps_float32_params_and_optimiser():
     opt_state = optimizer.init(params)
     config16 = ts.StepConfig(precision="bf16")
 
-    # every convolution (lax convolution, or dot_general for the CPU's 1x1 and small-map paths) and every linear
-    # layer of the network sees bf16 operands; the only float32 products are PoseNCE's similarities
+    # every convolution (lax convolution, oneDNN's ffi_call where the CPU has native bf16, or dot_general for the
+    # CPU's 1x1 and small-map paths) and every linear layer of the network sees bf16 operands; the only float32
+    # products are PoseNCE's similarities
     jaxpr = jax.make_jaxpr(lambda p, s, b: ts.loss_fn(p, s, b, config16))(params, state, batch)
-    products = [e for e in _all_eqns(jaxpr.jaxpr) if e.primitive.name in ("conv_general_dilated", "dot_general")]
+    products = [
+        e for e in _all_eqns(jaxpr.jaxpr) if e.primitive.name in ("conv_general_dilated", "dot_general", "ffi_call")
+    ]
     in_bf16 = [e for e in products if all(v.aval.dtype == jax.numpy.bfloat16 for v in e.invars)]
     assert len(in_bf16) == 2 * 20 + 9  # resnet18's 20 convolutions in both passes, the head's 9 linear layers
     assert all(v.aval.dtype == np.float32 for e in products if e not in in_bf16 for v in e.invars)
@@ -312,6 +316,68 @@ def test_bf16_runs_the_network_in_bf16_and_keeps_float32_params_and_optimiser():
     loss16, _ = jax.jit(lambda p, s, b: ts.loss_fn(p, s, b, config16))(params, state, batch)
     loss32 = step32(params, state, opt_state, batch)[3]["loss"]
     np.testing.assert_allclose(float(loss16), float(loss32), rtol=2e-2)
+
+
+# bfloat16 keeps 8 significant bits, and at a random initialisation on noise images this ResNet-18's gradient is a
+# sum of large cancelling terms: torch's own autocast step lands at a cosine of about 0.82 (convolutions), 0.84
+# (batch norm) and 0.90 (head) from its float32 gradient. pcjax's bf16 step must be as close to the float32 gradient
+# as that, within BF16_COSINE_MARGIN (measured: 0.01 better to 0.03 worse, XLA or oneDNN convolutions), and its
+# loss within BF16_LOSS_RTOL of torch's autocast loss (measured 2e-3).
+BF16_COSINE_MARGIN, BF16_LOSS_RTOL = 0.06, 1e-2
+GRADIENT_GROUPS = {"convolutions": ".conv", "batch norm": ".bn", "head": "head."}
+
+
+def torch_gradients(encoder, head):
+    """The .grad of every parameter after a torch backward, flat and in pcjax's layout (float64)."""
+    flat = {}
+    for name, module in (("encoder", encoder), ("head", head)):
+        for key, p in module.named_parameters():
+            if p.grad is not None and not key.startswith("fc."):
+                g = p.grad.double().numpy()
+                flat[f"{name}.{key}"] = g.transpose(2, 3, 1, 0) if g.ndim == 4 else g.T if g.ndim == 2 else g
+    return flat
+
+
+def torch_loss_and_gradients(batch, *, bf16):
+    encoder, head, _, _ = torch_models(seed=9)
+    loss, _, _ = torch_step(encoder, head, torch_optimizers(encoder, head), torch_batch(batch), bf16=bf16)
+    return loss, torch_gradients(encoder, head)
+
+
+def group_cosines(got, want):
+    """{group: cosine between got's and want's gradients of that group's tensors, concatenated} (GRADIENT_GROUPS;
+    the head's Linear biases before batch norm, whose true gradient is 0, left out)."""
+    cosines = {}
+    for group, part in GRADIENT_GROUPS.items():
+        keys = [k for k in sorted(want) if part in k and k not in PRE_BN_BIASES]
+        a, b = (np.concatenate([np.ravel(g[k]) for k in keys]) for g in (got, want))
+        cosines[group] = float(a @ b / np.sqrt((a @ a) * (b @ b)))
+    return cosines
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("convolutions", ["default", pytest.param("onednn", marks=needs_onednn)])
+def test_bf16_step_matches_torch_autocast_on_loss_and_gradient_directions(convolutions, monkeypatch):
+    """pcjax's bf16 gradient against torch's CPU bf16 autocast step (reference/torch_recipe.torch_step) on the same
+    weights and batch, with bf16 convolutions on this machine's default path or forced onto oneDNN's bf16 kernels
+    (emulated where the CPU lacks AVX512-BF16/AMX: the same arithmetic, slower)."""
+    if convolutions == "onednn":
+        monkeypatch.setattr(onednn, "bf16_isa", lambda: "forced by the test")
+    rng = np.random.default_rng(8)
+    _, _, params, state = torch_models(seed=9)
+    batch = random_batch(rng)
+    config16 = ts.StepConfig(precision="bf16")
+    grad_fn = jax.jit(jax.value_and_grad(lambda p: ts.loss_fn(p, state, batch, config16), has_aux=True))
+    jaxpr = jax.make_jaxpr(lambda p: ts.loss_fn(p, state, batch, config16))(params)
+    assert any(e.primitive.name == "ffi_call" for e in _all_eqns(jaxpr.jaxpr)) == onednn.runs(jax.numpy.bfloat16)
+    (loss16, _), grads16 = grad_fn(params)
+    grads16 = {k: np.asarray(v, np.float64) for k, v in model.flatten(grads16).items()}
+    torch16_loss, torch16 = torch_loss_and_gradients(batch, bf16=True)
+    _, torch32 = torch_loss_and_gradients(batch, bf16=False)
+    np.testing.assert_allclose(float(loss16), torch16_loss, rtol=BF16_LOSS_RTOL)
+    ours, theirs = group_cosines(grads16, torch32), group_cosines(torch16, torch32)
+    for group in GRADIENT_GROUPS:
+        assert ours[group] >= theirs[group] - BF16_COSINE_MARGIN, (group, ours, theirs)
 
 
 def _all_eqns(jaxpr):
