@@ -1,13 +1,15 @@
 """Where a ResNet-50 train step's time goes on the CPU: its convolution shapes one by one, forward and backward,
 pcjax's paths against PyTorch (channels_last, the faster torch layout on the CPU), same inputs, same process.
 
-    python -m benchmarks.conv_layers [--batch 32] [--reps 5]
+    python -m benchmarks.conv_layers [--batch 32] [--reps 5] [--precision bf16]
 
 Rows are the distinct convolutions of ResNet-50 at 224 px (torchvision v1.5 layout: the stride sits on the 3x3);
 per row the median milliseconds of the forward pass and of the backward pass (both gradients, d/dx and d/dweight)
 for every pcjax path that applies ("xla": lax.conv_general_dilated; "onednn": pcjax.onednn, where it builds; "dot":
 1x1 as slice + matmul; "patches": shifted slices + matmul) and for torch. The path pcjax picks on this backend is
-marked with *.
+marked with *. --precision bf16 runs every operand in bfloat16 on both sides (torch: the bf16 convolution its CPU
+autocast calls), so the rows say which bf16 kernels are fast on this CPU (oneDNN's bf16 is native with AMX-BF16 or
+AVX512-BF16, emulated without).
 """
 
 import argparse
@@ -33,7 +35,7 @@ LAYERS = (
 )
 
 
-def jax_timings(x, w, cotangent, stride: int, padding: int, impl: str, reps: int):
+def jax_timings(x, w, cotangent, stride: int, padding: int, impl: str, reps: int, dtype: str = "float32"):
     """(forward s, backward s) of pcjax.nn.conv2d with `impl`; backward = both gradients given the cotangent (the
     convolution is linear, so its VJP needs no forward pass and XLA leaves it out)."""
     import jax
@@ -45,17 +47,18 @@ def jax_timings(x, w, cotangent, stride: int, padding: int, impl: str, reps: int
 
     forward = jax.jit(conv)
     grads = jax.jit(lambda x, w, cotangent: jax.vjp(conv, x, w)[1](cotangent))
-    x, w, cotangent = jax.device_put((x, w, cotangent))  # on the device once, as activations are
+    x, w, cotangent = (jax.numpy.asarray(a, dtype) for a in (x, w, cotangent))  # on the device once, as activations
     fwd = median_seconds(lambda: jax.block_until_ready(forward(x, w)), reps, warmup=1)
     return fwd, median_seconds(lambda: jax.block_until_ready(grads(x, w, cotangent)), reps, warmup=1)
 
 
-def torch_timings(x, w, cotangent, stride: int, padding: int, reps: int):
+def torch_timings(x, w, cotangent, stride: int, padding: int, reps: int, dtype: str = "float32"):
     import torch
 
-    xt = torch.tensor(x).permute(0, 3, 1, 2).contiguous(memory_format=torch.channels_last).requires_grad_()
-    wt = torch.tensor(w).permute(3, 2, 0, 1).contiguous().requires_grad_()
-    gt = torch.tensor(cotangent).permute(0, 3, 1, 2).contiguous(memory_format=torch.channels_last)
+    dt = getattr(torch, dtype)
+    xt = torch.tensor(x).permute(0, 3, 1, 2).to(dt).contiguous(memory_format=torch.channels_last).requires_grad_()
+    wt = torch.tensor(w).permute(3, 2, 0, 1).to(dt).contiguous().requires_grad_()
+    gt = torch.tensor(cotangent).permute(0, 3, 1, 2).to(dt).contiguous(memory_format=torch.channels_last)
 
     def forward():
         with torch.no_grad():
@@ -73,7 +76,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--batch", type=int, default=32, help="images (32: the paper's B = 8 originals x 4 views)")
     parser.add_argument("--reps", type=int, default=5)
+    parser.add_argument("--precision", choices=("f32", "bf16"), default="f32", help="operands of both frameworks")
     args = parser.parse_args(argv)
+    dtype = {"f32": "float32", "bf16": "bfloat16"}[args.precision]
 
     import torch
 
@@ -83,8 +88,13 @@ def main(argv=None) -> int:
     torch.set_num_threads(len(os.sched_getaffinity(0)))
     flags = pcjax.platform.settings()["XLA_FLAGS"]
     status = onednn.status()
-    dnnl = f"oneDNN {status['version']}" if status["enabled"] else f"no oneDNN ({status['reason']})"
-    print(f"XLA_FLAGS: {flags}; {dnnl}; batch {args.batch}; torch channels_last, {torch.get_num_threads()} threads")
+    dnnl = (
+        f"oneDNN {status['version']} (bf16 ISA: {status['bf16_isa']})"
+        if status["enabled"]
+        else f"no oneDNN ({status['reason']})"
+    )
+    threads = torch.get_num_threads()
+    print(f"XLA_FLAGS: {flags}; {dnnl}; batch {args.batch}, {dtype}; torch channels_last, {threads} threads")
     print(f"{'layer':>26} | {'path':>8} {'fwd ms':>7} {'bwd ms':>7} | {'torch fwd':>9} {'bwd':>5} | time / torch")
     rng = np.random.default_rng(0)
     for side, cin, cout, k, stride in LAYERS:
@@ -93,12 +103,12 @@ def main(argv=None) -> int:
         w = (rng.standard_normal((k, k, cin, cout)) / np.sqrt(k * k * cin)).astype(np.float32)
         out = nn.conv_output_hw((side, side), (k, k), stride=stride, padding=padding)
         cotangent = rng.standard_normal((args.batch, *out, cout)).astype(np.float32)
-        chosen = nn.conv_impl((k, k), out)
-        t_fwd, t_bwd = torch_timings(x, w, cotangent, stride, padding, args.reps)
+        chosen = nn.conv_impl((k, k), out, dtype=dtype)
+        t_fwd, t_bwd = torch_timings(x, w, cotangent, stride, padding, args.reps, dtype)
         name = f"{side}x{side}x{cin}->{cout} {k}x{k}/{stride}"
         impls = ("xla", "onednn") if status["enabled"] else ("xla",)
         for impl in (*impls, "dot", "patches") if k == 1 else (*impls, "patches"):
-            fwd, bwd = jax_timings(x, w, cotangent, stride, padding, impl, args.reps)
+            fwd, bwd = jax_timings(x, w, cotangent, stride, padding, impl, args.reps, dtype)
             mark = "*" if impl == chosen else " "
             print(
                 f"{name:>26} | {impl + mark:>8} {fwd * 1e3:7.1f} {bwd * 1e3:7.1f} |"
