@@ -3,7 +3,9 @@ baseline (always the training set's mean pose) on the training classes. A broken
 turns this red.
 
 Measured when written: 25 training objects, 60 steps of batch 8 at 32 px; loss 12.8 -> 7.2, Acc30 0.36 against
-the prior's 0.08, MedErr 73° against 93°. The bars below leave room for another CPU's rounding.
+the prior's 0.08, MedErr 73° against 93°. The bars below leave room for another CPU's rounding. In bf16 (measured
+2026-12-17, XLA's bf16 convolutions): loss 12.8 -> 6.9, Acc30 0.64 (MedErr 11°) against 0.32 (64°) for the f32
+run of the same day; 25 objects make either figure noisy, and both clear the same bars.
 """
 
 import dataclasses
@@ -18,7 +20,10 @@ from pcjax.runlog import RunLog, read_jsonl
 
 
 @pytest.mark.slow
-def test_a_short_run_learns_more_than_the_prior(tmp_path):
+@pytest.mark.parametrize("precision", ["f32", "bf16"])
+def test_a_short_run_learns_more_than_the_prior(tmp_path, precision):
+    """The same bars for a bf16 run (bf16 network, float32 parameters and optimiser): it learns as well as float32
+    within this test's margins."""
     root = tmp_path / "set"
     synthetic.build_dataset(root, images=32, seed=3, size=48, val_fraction=0.0)
     run = dataclasses.replace(
@@ -33,6 +38,7 @@ def test_a_short_run_learns_more_than_the_prior(tmp_path):
         lr_step=0,
         eval=False,
         workers=1,
+        precision=precision,
     )
     log = RunLog(run.run_folder, True)
     try:
