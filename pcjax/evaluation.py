@@ -87,6 +87,7 @@ def predict_rows(
     features=False,
     skip_bad=False,
     fold_batch_norm=True,
+    precision="f32",
 ):
     """Predictions for every row of `rows` -> dict.
 
@@ -95,6 +96,7 @@ def predict_rows(
     the next ones. flip_aggregation: also the mirrored crops, `inference.aggregate_flip`. features: keep the encoder
     features. skip_bad: rows of a missing or undecodable image are left out (else loader.BadImageError).
     fold_batch_norm: run the forward with batch norm folded into the convolutions (pcjax.fold; same predictions).
+    precision: "f32" or "bf16" (model.PRECISIONS): the network's dtype, after folding (model.infer).
     progress: optional callable(done, total).
 
     Returns {"angles": (N, 3) degrees, "confidence": (N, 3) softmax probability of each chosen bin, "mirrored":
@@ -103,7 +105,7 @@ def predict_rows(
     """
     import jax
 
-    from pcjax import fold, inference
+    from pcjax import fold, inference, model
     from pcjax.data import loader
 
     if batch_size < 1:
@@ -113,6 +115,7 @@ def predict_rows(
         raise ValueError("no rows to predict")
     if fold_batch_norm:
         params, state = fold.fold_model(params, state)
+    params = model.cast_floats(params, model.PRECISIONS[precision])
     params, state = jax.device_put((params, state), jax.local_devices()[0])
     forward = inference.predict_with_features if features else inference.predict_with_confidence
     result = {

@@ -18,17 +18,17 @@ from pcjax.pose import bin_confidences, decode_bins, flip_angles
 @jax.jit
 def predict_with_confidence(params, state, images):
     """images (N, S, S, 3) preprocessed crops -> (angles (N, 3) degrees, dataset convention; confidences (N, 3),
-    the softmax probability of the chosen bin of azimuth, elevation and in-plane rotation)."""
-    outputs, _ = model.apply(params, state, images, train=False)
+    the softmax probability of the chosen bin of azimuth, elevation and in-plane rotation). The network runs in the
+    parameters' dtype (model.infer), the bins are decoded in float32."""
+    outputs, _ = model.infer(params, state, images)
     return decode_bins(outputs), bin_confidences(outputs)
 
 
 @jax.jit
 def predict_with_features(params, state, images):
     """images (N, S, S, 3) preprocessed crops -> (angles (N, 3) degrees, confidences (N, 3), encoder features
-    (N, D)): predict_with_confidence plus the pooled features (for t-SNE plots)."""
-    feats, _ = model.features(params, state, images, train=False)
-    outputs, _ = model.head_apply(params, state, feats, train=False)
+    (N, D) float32): predict_with_confidence plus the pooled features (for t-SNE plots)."""
+    outputs, feats = model.infer(params, state, images)
     return decode_bins(outputs), bin_confidences(outputs), feats
 
 

@@ -83,11 +83,33 @@ def apply(params, state, images, *, train: bool = False, axis_name=None):
     return head_apply(params, state, feats, train=train, axis_name=axis_name)
 
 
+def infer(params, state, images):
+    """Eval-mode forward in the parameters' dtype (compute_dtype: bfloat16 parameters run a bfloat16 network):
+    images (N, H, W, 3) preprocessed crops -> (head outputs dict, encoder features (N, D)), both float32."""
+    feats, _ = features(params, state, images.astype(compute_dtype(params)), train=False)
+    outputs, _ = head_apply(params, state, feats, train=False)
+    return cast_floats(outputs, jnp.float32), feats.astype(jnp.float32)
+
+
 @jax.jit
 def predict(params, state, images):
     """images (N, H, W, 3) preprocessed crops -> (N, 3) degrees (azimuth, elevation, in-plane), dataset convention."""
-    outputs, _ = apply(params, state, images, train=False)
-    return decode_bins(outputs)
+    return decode_bins(infer(params, state, images)[0])
+
+
+# the compute dtypes of the --precision options; "f64" is for numerical checks against a float64 reference (needs
+# jax_enable_x64)
+PRECISIONS = {"f32": jnp.float32, "bf16": jnp.bfloat16, "f64": jnp.float64}
+
+
+def cast_floats(tree, dtype):
+    """The tree with every floating-point leaf in `dtype` (integer leaves, e.g. batch counts, unchanged)."""
+    return jax.tree.map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
+
+
+def compute_dtype(params):
+    """The dtype a forward pass on `params` runs in: that of the encoder's first floating-point parameter."""
+    return next(x.dtype for x in jax.tree.leaves(params["encoder"]) if jnp.issubdtype(x.dtype, jnp.floating))
 
 
 def flatten(tree, prefix: str = "") -> dict:

@@ -12,6 +12,7 @@ from pcjax.cli import at_least, check_fields, option
 from pcjax.limits import MIN_IMAGE_SIZE
 
 SPLITS = ("val", "all")
+PRECISIONS = ("f32", "bf16")
 
 
 def _degrees(value) -> bool | str:
@@ -50,6 +51,9 @@ class EvaluateOptions:
     bs: int = option(64, "batch size", check=at_least(1))
     workers: int = option(2, "image loading threads", check=at_least(1))
     fold: bool = option(True, "fold batch norm into the convolutions (--no-fold keeps them apart)")
+    precision: str = option(
+        "f32", "bf16: the network in bfloat16 (weights and activations; bins decoded in float32)", choices=PRECISIONS
+    )
     out: str | None = option(
         None, "output folder (default: eval-<dataset>-<split>[-flip][-<detections>]/ beside the weights; viewpoints/)"
     )
@@ -225,6 +229,7 @@ def evaluate_dataset(args: EvaluateOptions, say=print) -> int:
             features=args.tsne,
             skip_bad=args.skip_bad,
             fold_batch_norm=args.fold,
+            precision=args.precision,
             progress=Progress(count, label="evaluating", every_s=5.0, skip_first=True),
         )
     except loader.BadImageError as error:
@@ -242,6 +247,7 @@ def evaluate_dataset(args: EvaluateOptions, say=print) -> int:
         "table": table_path,
         "split": args.split,
         "image_size": image_size,
+        "precision": args.precision,
         "boxes": args.boxes or "ground truth",
         "flip_aggregation": args.flip_aggregation,
         "thresholds": thresholds,
@@ -331,7 +337,7 @@ def write_figures(args, out, evaluated, order, layout, title) -> None:
 def predict_images(args: EvaluateOptions, say=print) -> int:
     import numpy as np
 
-    from pcjax import detections, drawing, evaluation, fold, inference, report
+    from pcjax import detections, drawing, evaluation, fold, inference, model, report
     from pcjax.data import loader
     from pcjax.data import table as tables
     from pcjax.files import atomic_write_bytes, atomic_write_json
@@ -346,6 +352,7 @@ def predict_images(args: EvaluateOptions, say=print) -> int:
     params, state, info = evaluation.load_weights(args.weights, args.image_size)
     if args.fold:
         params, state = fold.fold_model(params, state)
+    params = model.cast_floats(params, model.PRECISIONS[args.precision])
     image_size = info["image_size"]
     prepare_out(out)
     bad = [path for path in args.images if tables.image_size(path) is None]
@@ -400,6 +407,7 @@ def predict_images(args: EvaluateOptions, say=print) -> int:
         {
             "weights": info["source"],
             "image_size": image_size,
+            "precision": args.precision,
             "flip_aggregation": args.flip_aggregation,
             "boxes": args.boxes or "whole image",
             "objects": records,

@@ -25,8 +25,7 @@ from pcjax.losses import angle_loss, pose_nce
 from pcjax.pose import POSE_VIEWS, decode_bins
 
 AXIS = "batch"
-# "f64" is for numerical checks against a float64 reference (needs jax_enable_x64; the losses stay float32)
-PRECISIONS = {"f32": jnp.float32, "bf16": jnp.bfloat16, "f64": jnp.float64}
+PRECISIONS = model.PRECISIONS  # the losses stay float32 at every precision
 
 
 class StepConfig(NamedTuple):
@@ -120,10 +119,6 @@ def decay_step_of(lr_step_epoch: int, steps_per_epoch: int) -> int:
 # ------------------------------------------------------------------------------------------------ the loss
 
 
-def _cast_floats(tree, dtype):
-    return jax.tree.map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
-
-
 def _restore_dtypes(tree, like):
     return jax.tree.map(lambda x, ref: x.astype(ref.dtype), tree, like)
 
@@ -140,11 +135,11 @@ def loss_fn(params, state, batch, config: StepConfig, axis_name=None):
     images = views.reshape(num_views * b, *views.shape[2:])
     labels = angles.reshape(num_views * b, 3)
     train_encoder = not config.freeze_encoder
-    fwd_params = _cast_floats(params, dtype)
+    fwd_params = model.cast_floats(params, dtype)
 
     feats, new_state = model.features(fwd_params, state, images.astype(dtype), train=train_encoder, axis_name=axis_name)
     outputs, new_state = model.head_apply(fwd_params, new_state, feats, train=True, axis_name=axis_name)
-    outputs = _cast_floats(outputs, jnp.float32)
+    outputs = model.cast_floats(outputs, jnp.float32)
     loss_angle = angle_loss(outputs, labels)
 
     if config.pose_nce:

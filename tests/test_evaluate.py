@@ -101,6 +101,43 @@ def test_reports_and_predictions_agree_with_model_predict(capsys, dataset, weigh
     np.testing.assert_allclose(predicted["error_deg"], evaluation_errors(want, rows), atol=1e-2)
 
 
+def test_bf16_evaluation_runs_the_network_in_bf16_and_agrees_with_float32(capsys, dataset, weights, tmp_path):
+    """--precision bf16: every convolution and linear layer of the (folded) network sees bfloat16 operands, the
+    bins are decoded in float32, and the angles stay close to the float32 ones: bf16 moves the logits by about 1 %,
+    so an angle moves by a fraction of a degree unless an argmax flips (measured: the 12 objects here moved by at most
+    0.002°)."""
+    out = tmp_path / "out"
+    assert run_eval(capsys, weights, dataset, out, "--precision", "bf16")[0] == 0
+    assert json.loads((out / "eval.json").read_text())["precision"] == "bf16"
+    predicted = read_csv(out / "predictions.csv")
+    got = np.stack([predicted["pred_azimuth"], predicted["pred_elevation"], predicted["pred_inplane"]], 1)
+    rows = tables.select(tables.read_table(dataset / "annotations.csv"), split="all")
+    crops = crops_of(dataset, rows)
+    want = np.asarray(model.predict(*model.load(weights), crops))
+    moved = np.abs((got - want + 180.0) % 360.0 - 180.0)
+    assert np.mean(np.all(moved <= 2.0, axis=1)) >= 0.9, moved
+
+    params, state = model.load(weights)
+    params16 = model.cast_floats(params, jax.numpy.bfloat16)
+    jaxpr = jax.make_jaxpr(lambda p, s, x: model.infer(p, s, x))(params16, state, crops)
+    names = ("conv_general_dilated", "dot_general", "ffi_call")
+    products = [e for e in _all_eqns(jaxpr.jaxpr) if e.primitive.name in names]
+    assert products and all(v.aval.dtype == jax.numpy.bfloat16 for e in products for v in e.invars)
+    outputs, feats = model.infer(params16, state, crops)
+    assert feats.dtype == np.float32 and all(v.dtype == np.float32 for v in outputs.values())
+
+
+def _all_eqns(jaxpr):
+    """The equations of a jaxpr and of every jaxpr nested in its equations' parameters."""
+    for eqn in jaxpr.eqns:
+        yield eqn
+        for value in eqn.params.values():
+            for inner in value if isinstance(value, (tuple, list)) else (value,):
+                inner = getattr(inner, "jaxpr", inner)
+                if hasattr(inner, "eqns"):
+                    yield from _all_eqns(inner)
+
+
 def evaluation_errors(pred, rows):
     from pcjax import metrics
 
