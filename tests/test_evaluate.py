@@ -16,6 +16,7 @@ import pytest
 from pcjax import evaluation, limits, model, protocols
 from pcjax.data import preprocess_crop, synthetic
 from pcjax.data import table as tables
+from tests.support.jaxprs import PRODUCTS, all_eqns
 
 REPO = Path(__file__).resolve().parents[1]
 evaluate = runpy.run_path(str(REPO / "evaluate.py"), run_name="evaluate_cli")
@@ -120,22 +121,10 @@ def test_bf16_evaluation_runs_the_network_in_bf16_and_agrees_with_float32(capsys
     params, state = model.load(weights)
     params16 = model.cast_floats(params, jax.numpy.bfloat16)
     jaxpr = jax.make_jaxpr(lambda p, s, x: model.infer(p, s, x))(params16, state, crops)
-    names = ("conv_general_dilated", "dot_general", "ffi_call")
-    products = [e for e in _all_eqns(jaxpr.jaxpr) if e.primitive.name in names]
+    products = [e for e in all_eqns(jaxpr.jaxpr) if e.primitive.name in PRODUCTS]
     assert products and all(v.aval.dtype == jax.numpy.bfloat16 for e in products for v in e.invars)
     outputs, feats = model.infer(params16, state, crops)
     assert feats.dtype == np.float32 and all(v.dtype == np.float32 for v in outputs.values())
-
-
-def _all_eqns(jaxpr):
-    """The equations of a jaxpr and of every jaxpr nested in its equations' parameters."""
-    for eqn in jaxpr.eqns:
-        yield eqn
-        for value in eqn.params.values():
-            for inner in value if isinstance(value, (tuple, list)) else (value,):
-                inner = getattr(inner, "jaxpr", inner)
-                if hasattr(inner, "eqns"):
-                    yield from _all_eqns(inner)
 
 
 def evaluation_errors(pred, rows):

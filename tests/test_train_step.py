@@ -4,7 +4,6 @@ frozen and in bf16."""
 import functools
 
 import jax
-import jax.extend.core
 import numpy as np
 import optax
 import pytest
@@ -16,6 +15,7 @@ from pcjax.data import loader
 from reference.torch_models import random_head, random_resnet
 from reference.torch_recipe import torch_batch, torch_step, torch_trees
 from tests.support.conv_checks import needs_onednn
+from tests.support.jaxprs import PRODUCTS, all_eqns
 
 ARCH, SIZE, B = "resnet18", 32, 4
 LR, LR_FEAT = 1e-3, 5e-4
@@ -299,9 +299,7 @@ def test_bf16_runs_the_network_in_bf16_and_keeps_float32_params_and_optimiser():
     # CPU's 1x1 and small-map paths) and every linear layer of the network sees bf16 operands; the only float32
     # products are PoseNCE's similarities
     jaxpr = jax.make_jaxpr(lambda p, s, b: ts.loss_fn(p, s, b, config16))(params, state, batch)
-    products = [
-        e for e in _all_eqns(jaxpr.jaxpr) if e.primitive.name in ("conv_general_dilated", "dot_general", "ffi_call")
-    ]
+    products = [e for e in all_eqns(jaxpr.jaxpr) if e.primitive.name in PRODUCTS]
     in_bf16 = [e for e in products if all(v.aval.dtype == jax.numpy.bfloat16 for v in e.invars)]
     assert len(in_bf16) == 2 * 20 + 9  # resnet18's 20 convolutions in both passes, the head's 9 linear layers
     assert all(v.aval.dtype == np.float32 for e in products if e not in in_bf16 for v in e.invars)
@@ -369,7 +367,7 @@ def test_bf16_step_matches_torch_autocast_on_loss_and_gradient_directions(convol
     config16 = ts.StepConfig(precision="bf16")
     grad_fn = jax.jit(jax.value_and_grad(lambda p: ts.loss_fn(p, state, batch, config16), has_aux=True))
     jaxpr = jax.make_jaxpr(lambda p: ts.loss_fn(p, state, batch, config16))(params)
-    assert any(e.primitive.name == "ffi_call" for e in _all_eqns(jaxpr.jaxpr)) == onednn.runs(jax.numpy.bfloat16)
+    assert any(e.primitive.name == "ffi_call" for e in all_eqns(jaxpr.jaxpr)) == onednn.runs(jax.numpy.bfloat16)
     (loss16, _), grads16 = grad_fn(params)
     grads16 = {k: np.asarray(v, np.float64) for k, v in model.flatten(grads16).items()}
     torch16_loss, torch16 = torch_loss_and_gradients(batch, bf16=True)
@@ -378,17 +376,6 @@ def test_bf16_step_matches_torch_autocast_on_loss_and_gradient_directions(convol
     ours, theirs = group_cosines(grads16, torch32), group_cosines(torch16, torch32)
     for group in GRADIENT_GROUPS:
         assert ours[group] >= theirs[group] - BF16_COSINE_MARGIN, (group, ours, theirs)
-
-
-def _all_eqns(jaxpr):
-    """The equations of a jaxpr and of every jaxpr nested in it (jit-wrapped jnp functions, custom_jvp, ...)."""
-    for eqn in jaxpr.eqns:
-        yield eqn
-        for param in eqn.params.values():
-            for sub in param if isinstance(param, (list, tuple)) else (param,):
-                inner = getattr(sub, "jaxpr", sub)
-                if isinstance(inner, jax.extend.core.Jaxpr):
-                    yield from _all_eqns(inner)
 
 
 def test_device_batch_splits_each_view_per_device():
