@@ -21,6 +21,7 @@ import argparse
 import sys
 
 from pcjax import cli
+from pcjax.platform import preload_allocator
 from pcjax.protocols import EvaluateOptions
 
 
@@ -61,4 +62,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    preload_allocator()  # jax is not imported yet: may start this command again under tcmalloc (pcjax.platform)
     sys.exit(main())

@@ -29,8 +29,13 @@ import os
 import sys
 import time
 
-from pcjax import cli
-from pcjax import config as configs
+from pcjax.platform import preload_allocator
+
+if __name__ == "__main__":
+    preload_allocator()  # before jax is imported: may start this command again under tcmalloc (pcjax.platform)
+
+from pcjax import cli  # noqa: E402
+from pcjax import config as configs  # noqa: E402
 
 
 def _env_int(name):

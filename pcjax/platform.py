@@ -149,7 +149,94 @@ def configure() -> dict:
     return settings()
 
 
+# ---------------------------------------------------------------------------------------------- the allocator
+
+ALLOCATOR_ENV = "PCJAX_ALLOCATOR"
+_PRELOADED_ENV = "PCJAX_ALLOCATOR_PRELOADED"  # set on the re-executed process: never re-execute twice
+# name -> (library files, in order of preference; environment it needs). tcmalloc: no report of allocations over
+# 1 GiB on stderr (ResNet-50 steps make them). jemalloc: freed pages are never returned to the system (with its
+# default decay it faults every step's buffers in again, as glibc does).
+ALLOCATORS = {
+    "tcmalloc": (
+        ("libtcmalloc_minimal.so.4", "libtcmalloc.so.4"),
+        {"TCMALLOC_LARGE_ALLOC_REPORT_THRESHOLD": "1" + "0" * 15},
+    ),
+    "jemalloc": (("libjemalloc.so.2",), {"MALLOC_CONF": "dirty_decay_ms:-1,muzzy_decay_ms:-1"}),
+}
+LIBRARY_DIRS = ("/usr/lib/x86_64-linux-gnu", "/usr/lib/aarch64-linux-gnu", "/usr/lib64", "/usr/lib", "/usr/local/lib")
+
+
+def allocator_library(name: str, dirs=LIBRARY_DIRS) -> str | None:
+    """The path of allocator `name`'s shared library (ALLOCATORS) in the system's library folders, else None."""
+    for filename in ALLOCATORS[name][0]:
+        for folder in dirs:
+            path = os.path.join(folder, filename)
+            if os.path.isfile(path):
+                return path
+    return None
+
+
+def allocator_environment(name: str, environ=None, dirs=LIBRARY_DIRS) -> dict | None:
+    """The environment that preloads allocator `name` (LD_PRELOAD and the allocator's settings, any of the user's
+    own kept), or None when its library is not installed."""
+    environ = os.environ if environ is None else environ
+    path = allocator_library(name, dirs)
+    if path is None:
+        return None
+    return {**ALLOCATORS[name][1], **environ, "LD_PRELOAD": path}
+
+
+def preload_allocator(environ=None, execve=os.execve, dirs=LIBRARY_DIRS) -> str:
+    """For pcjax's command lines, called first thing: run the command again under tcmalloc (else jemalloc), which
+    keep freed memory mapped. XLA's CPU runtime frees every step's buffers and glibc hands them back to the
+    system, so each training step faults them all in again: 1-1.4 s of kernel time per ResNet-50 B = 8 step,
+    6-7 s after PyTorch steps (benchmarks/README.md, "The allocator"). Returns why it did not (when it did, the
+    process is replaced and nothing returns).
+
+    PCJAX_ALLOCATOR: "auto" (the default: tcmalloc, else jemalloc, else the system's), "tcmalloc", "jemalloc", or
+    "system" (never). Only where it is safe: Linux, a CPU-only JAX, not started yet (jax not imported), and no
+    LD_PRELOAD of the user's; a named allocator that is not installed is an error."""
+    environ = os.environ if environ is None else environ
+    choice = environ.get(ALLOCATOR_ENV, "auto").strip().lower() or "auto"
+    if choice not in ("auto", "system", *ALLOCATORS):
+        raise ValueError(f"{ALLOCATOR_ENV}={environ[ALLOCATOR_ENV]!r}: expected auto, system, {', '.join(ALLOCATORS)}")
+    if environ.get(_PRELOADED_ENV):
+        return f"preloaded {environ[_PRELOADED_ENV]}"
+    if choice == "system":
+        return f"{ALLOCATOR_ENV}=system"
+    if environ.get("LD_PRELOAD"):
+        return "user LD_PRELOAD"
+    if not sys.platform.startswith("linux") or "jax" in sys.modules or not cpu_only_jax(environ):
+        return "not a fresh CPU-only process on Linux"
+    for name in (choice,) if choice in ALLOCATORS else tuple(ALLOCATORS):
+        env = allocator_environment(name, environ, dirs)
+        if env is not None:
+            for key in _set_by_configure(environ):  # the new process's `import pcjax` sets them again, and says so
+                env.pop(key, None)
+            execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], {**env, _PRELOADED_ENV: name})
+            return f"re-executed with {name}"  # only reached when execve is not the real one (tests)
+    if choice in ALLOCATORS:
+        raise ValueError(f"{ALLOCATOR_ENV}={choice}: {ALLOCATORS[choice][0][0]} not found in {', '.join(dirs)}")
+    return "no tcmalloc or jemalloc installed"
+
+
+def _set_by_configure(environ) -> list[str]:
+    """The environment variables this process's configure() set (not the user's)."""
+    keys = ["XLA_FLAGS"] if _settings.get("xla_flags") == "set" else []
+    if _settings.get("compilation_cache") == environ.get("JAX_COMPILATION_CACHE_DIR"):
+        keys.append("JAX_COMPILATION_CACHE_DIR")
+    return keys
+
+
+def allocator() -> str:
+    """The allocator this process runs with: "tcmalloc" or "jemalloc" (preloaded by pcjax), "LD_PRELOAD=..." (the
+    user's), else "system"."""
+    if os.environ.get(_PRELOADED_ENV):
+        return os.environ[_PRELOADED_ENV]
+    return f"LD_PRELOAD={os.environ['LD_PRELOAD']}" if os.environ.get("LD_PRELOAD") else "system"
+
+
 def settings() -> dict:
     """What configure() did: {"xla_flags": status, "compilation_cache": folder or status}, plus the XLA_FLAGS and
     the CPU the process runs with."""
-    return {**_settings, "XLA_FLAGS": os.environ.get("XLA_FLAGS"), "cpu": cpu_info()}
+    return {**_settings, "XLA_FLAGS": os.environ.get("XLA_FLAGS"), "allocator": allocator(), "cpu": cpu_info()}

@@ -22,8 +22,13 @@ import glob
 import os
 import sys
 
-from pcjax import cli
-from pcjax.pretrain.config import DEFAULTS, PretrainConfig
+from pcjax.platform import preload_allocator
+
+if __name__ == "__main__":
+    preload_allocator()  # before jax is imported: may start this command again under tcmalloc (pcjax.platform)
+
+from pcjax import cli  # noqa: E402
+from pcjax.pretrain.config import DEFAULTS, PretrainConfig  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:
