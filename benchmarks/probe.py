@@ -3,11 +3,14 @@ its own process (compile time against a given persistent-cache folder; peak RSS 
 
     python -m benchmarks.probe compile --cache DIR [--arch resnet50 --size 224 --batch 8]
     python -m benchmarks.probe rss --framework pcjax|torch [--arch ... --size ... --batch ... --steps 2]
+    python -m benchmarks.probe steps [--after-torch K] [--arch ... --size ... --batch ... --steps 2]
 
 compile: seconds to trace + lower, to compile (or load from the cache) and to run the first step, of the pcjax
 training step, with JAX's persistent compilation cache in DIR (pcjax's default settings otherwise).
 rss: peak resident set size (VmHWM) of this process after building the model and taking `--steps` steps,
 and the RSS before the first step (weights and batch allocated, nothing run).
+steps: wall, user and kernel time and minor page faults per pcjax train step (steps_probe), under whatever
+allocator the environment preloads (LD_PRELOAD; benchmarks.allocators runs it under each).
 """
 
 import argparse
@@ -87,19 +90,72 @@ def rss_probe(args) -> dict:
     }
 
 
+def _usage() -> tuple:
+    """(wall s, user s, kernel s, minor page faults) of this process so far."""
+    import resource
+    import time
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return time.perf_counter(), r.ru_utime, r.ru_stime, r.ru_minflt
+
+
+def steps_probe(args) -> dict:
+    """Per pcjax train step: wall, user and kernel seconds and minor page faults (getrusage), medians over --steps
+    steps after one untimed step; with --after-torch K, K torch steps of the same size run before each timed one
+    (outside its figures), as in the alternating benchmark rows."""
+    import statistics
+
+    import jax
+
+    from benchmarks import workloads
+
+    run, _ = workloads.jax_train_step(args.arch, args.size, args.batch)
+    torch_run = None
+    if args.after_torch:
+        import torch
+
+        torch.set_num_threads(os.cpu_count() or 1)
+        torch_run = workloads.torch_train_step(args.arch, args.size, args.batch)
+    run()
+    rows = []
+    for _ in range(args.steps):
+        for _ in range(args.after_torch):
+            torch_run()
+        before = _usage()
+        run()
+        rows.append([b - a for a, b in zip(before, _usage(), strict=True)])
+    median = lambda k: statistics.median(r[k] for r in rows)
+    return {
+        "arch": args.arch,
+        "size": args.size,
+        "batch": args.batch,
+        "after_torch": args.after_torch,
+        "preload": os.environ.get("LD_PRELOAD", ""),
+        "malloc_conf": os.environ.get("MALLOC_CONF", ""),
+        "wall_s": median(0),
+        "user_s": median(1),
+        "kernel_s": median(2),
+        "minor_faults": median(3),
+        "steps": rows,
+        "peak_rss_mb": rss_mib(peak=True),
+        "jax": jax.__version__,
+    }
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("what", choices=("compile", "rss"))
+    parser.add_argument("what", choices=("compile", "rss", "steps"))
     parser.add_argument("--cache", help="compile: the persistent compilation cache folder")
     parser.add_argument("--framework", choices=("pcjax", "torch"), default="pcjax")
     parser.add_argument("--arch", default="resnet50")
     parser.add_argument("--size", type=int, default=224)
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--steps", type=int, default=2)
+    parser.add_argument("--after-torch", type=int, default=0, help="steps: torch steps before each timed step")
     args = parser.parse_args(argv)
     if args.what == "compile" and not args.cache:
         parser.error("compile needs --cache DIR")
-    result = compile_probe(args) if args.what == "compile" else rss_probe(args)
+    result = {"compile": compile_probe, "rss": rss_probe, "steps": steps_probe}[args.what](args)
     print(json.dumps(result))
     return 0
 

@@ -210,8 +210,10 @@ def moco_figure(arch, size, b, queue, reps) -> dict:
             "first_call_s": {"pcjax": compile_s}, **timed_rows(runs, reps, b, "images/s", title)}  # fmt: skip
 
 
-def _probe(*args) -> dict:
-    env = {**os.environ, "PYTHONPATH": ROOT + os.pathsep + os.environ.get("PYTHONPATH", "")}
+def probe(*args, env=None) -> dict:
+    """The JSON line of `python -m benchmarks.probe ARGS` in a fresh interpreter; env: overrides of this process's
+    environment."""
+    env = {**os.environ, **(env or {}), "PYTHONPATH": ROOT + os.pathsep + os.environ.get("PYTHONPATH", "")}
     done = subprocess.run([sys.executable, "-m", "benchmarks.probe", *args], capture_output=True, text=True,
                           cwd=ROOT, env=env)  # fmt: skip
     if done.returncode != 0:
@@ -228,15 +230,15 @@ def compile_figure(arch, size, b, *, cold: bool) -> dict:
     common = ["--arch", arch, "--size", str(size), "--batch", str(b)]
     if cold:
         with tempfile.TemporaryDirectory(prefix="pcjax_cache_") as folder:
-            result["cold"] = _probe("compile", "--cache", folder, *common)
-            result["warm"] = _probe("compile", "--cache", folder, *common)
+            result["cold"] = probe("compile", "--cache", folder, *common)
+            result["warm"] = probe("compile", "--cache", folder, *common)
     else:
         folder = pcjax.platform.settings()["compilation_cache"]
         if folder.startswith("user: "):
             folder = folder[len("user: ") :]
         elif folder == "off":
             folder = tempfile.mkdtemp(prefix="pcjax_")
-        result["warm"] = _probe("compile", "--cache", folder, *common)
+        result["warm"] = probe("compile", "--cache", folder, *common)
     print(f"\ncompile of the train step, {arch} {size}px B = {b} (fresh interpreter each):")
     for kind in ("cold", "warm"):
         if kind in result:
@@ -248,7 +250,7 @@ def compile_figure(arch, size, b, *, cold: bool) -> dict:
 
 
 def rss_figure(arch, size, b) -> dict:
-    rows = {fw: _probe("rss", "--framework", fw, "--arch", arch, "--size", str(size), "--batch", str(b))
+    rows = {fw: probe("rss", "--framework", fw, "--arch", arch, "--size", str(size), "--batch", str(b))
             for fw in ("pcjax", "torch")}  # fmt: skip
     ratio = rows["pcjax"]["peak_rss_mb"] / rows["torch"]["peak_rss_mb"]
     print(f"\npeak RSS of the train step, {arch} {size}px B = {b}, 2 steps (fresh interpreter each; pcjax with its "

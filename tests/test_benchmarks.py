@@ -115,3 +115,29 @@ def test_workloads_time_each_framework_on_the_same_weights_at_a_tiny_size():
             ratios = ("ratio", "ratio_min", "ratio_max") if name == "pcjax" else ("pcjax_ratio", "pcjax_ratio_min")
             assert all(np.isfinite(row[k]) and row[k] > 0 for k in ratios)
         assert rows["pcjax"]["ratio"] == pytest.approx(rows[reference]["pcjax_ratio"])  # one pairing, two views
+
+
+def test_allocator_table_has_a_row_per_allocator_and_setting():
+    from benchmarks import allocators
+
+    found, missing = allocators.allocator_environments()
+    assert found["system"]["PCJAX_ALLOCATOR"] == "system" and set(found) | set(missing) == {
+        "system",
+        "tcmalloc",
+        "jemalloc",
+    }
+    assert all(
+        env["LD_PRELOAD"].endswith(".so.4") or env["LD_PRELOAD"].endswith(".so.2")
+        for name, env in found.items()
+        if name != "system"
+    )
+    result = {"arch": "resnet50", "size": 224, "batch": 8, "steps": [[1.0]] * 3, "wall_s": 4.5, "user_s": 7.0,
+              "kernel_s": 1.25, "minor_faults": 686000.0, "peak_rss_mb": 4209.0}  # fmt: skip
+    results = [
+        {"allocator": "system", **result, "after_torch": 0},
+        {"allocator": "tcmalloc", **result, "after_torch": 1},
+    ]
+    table = allocators.markdown(results, ["jemalloc"], (2.5, 2.0, 1.0))
+    assert "medians of 3 steps after an untimed one; load average at start 2.50; not installed: jemalloc" in table
+    assert "| system | pcjax steps only | 4.50 | 7.00 | 1.25 | 686,000 | 4209 |" in table
+    assert "| tcmalloc | 1 torch step(s) |" in table
