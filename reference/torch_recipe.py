@@ -100,7 +100,9 @@ def torch_step(encoder, head, optimizers, batch, *, kappa=1.0, tau=0.5, frozen=F
     head.train()
 
     def network(forward, images):
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        if not bf16:
+            return forward(images)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
             out = forward(images)
         return out.float() if torch.is_tensor(out) else {k: v.float() for k, v in out.items()}
 
