@@ -2,11 +2,14 @@
 its own process (compile time against a given persistent-cache folder; peak RSS of one framework alone).
 
     python -m benchmarks.probe compile --cache DIR [--arch resnet50 --size 224 --batch 8]
+    python -m benchmarks.probe warm-start --cache DIR [--arch resnet50 --size 224 --batch 8]
     python -m benchmarks.probe rss --framework pcjax|torch [--arch ... --size ... --batch ... --steps 2]
     python -m benchmarks.probe steps [--after-torch K] [--arch ... --size ... --batch ... --steps 2]
 
 compile: seconds to trace + lower, to compile (or load from the cache) and to run the first step, of the pcjax
 training step, with JAX's persistent compilation cache in DIR (pcjax's default settings otherwise).
+warm-start: the parts of a start up to the first step with the exported step (pcjax.step_export) and both
+caches under DIR: run it twice on one DIR for the warm start.
 rss: peak resident set size (VmHWM) of this process after building the model and taking `--steps` steps,
 and the RSS before the first step (weights and batch allocated, nothing run).
 steps: wall, user and kernel time and minor page faults per pcjax train step (steps_probe), under whatever
@@ -53,6 +56,34 @@ def compile_probe(args) -> dict:
         "peak_rss_mb": rss_mib(peak=True),
         "settings": {k: v for k, v in pcjax.platform.settings().items() if k != "cpu"},
     }
+
+
+def warm_start_probe(args) -> dict:
+    """What train.py does before its first step runs, in parts: import (jax, pcjax's step modules), setup (model
+    and inputs), prepare (the exported step: key, read or export; pcjax.step_export) and the first call (lower the
+    wrapper, compile it or load it from the compilation cache, run the step), with both caches under --cache."""
+    clock = Timer()
+    os.environ["PCJAX_COMPILATION_CACHE"] = os.path.join(args.cache, "jax")
+    os.environ["XDG_CACHE_HOME"] = args.cache
+    import jax
+
+    from benchmarks.workloads import jax_step_inputs
+    from pcjax import model, step_export
+    from pcjax import train_step as ts
+
+    import_s = clock.lap()
+    trees = jax.jit(model.init, static_argnums=1)(jax.random.key(0), args.arch)
+    _, carry, batch = jax_step_inputs(args.arch, args.size, args.batch, trees=trees)
+    step = ts.exported_recipe_step(lr_feat=1.0, config=ts.StepConfig(), folder=step_export.cache_folder())
+    jax.block_until_ready((carry, batch))
+    setup_s = clock.lap()
+    leaves, treedef = jax.tree.flatten((*carry, batch))
+    step._prepare(leaves, treedef, len(jax.tree.leaves(carry)), jax.tree.structure(carry))
+    prepare_s = clock.lap()
+    jax.block_until_ready(step(*carry, batch))
+    first_call_s = clock.lap()
+    return {"import_s": import_s, "setup_s": setup_s, "prepare_s": prepare_s, "first_call_s": first_call_s,
+            "source": step.source, "peak_rss_mb": rss_mib(peak=True)}  # fmt: skip
 
 
 def rss_probe(args) -> dict:
@@ -144,7 +175,7 @@ def steps_probe(args) -> dict:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("what", choices=("compile", "rss", "steps"))
+    parser.add_argument("what", choices=("compile", "warm-start", "rss", "steps"))
     parser.add_argument("--cache", help="compile: the persistent compilation cache folder")
     parser.add_argument("--framework", choices=("pcjax", "torch"), default="pcjax")
     parser.add_argument("--arch", default="resnet50")
@@ -153,9 +184,10 @@ def main(argv=None) -> int:
     parser.add_argument("--steps", type=int, default=2)
     parser.add_argument("--after-torch", type=int, default=0, help="steps: torch steps before each timed step")
     args = parser.parse_args(argv)
-    if args.what == "compile" and not args.cache:
-        parser.error("compile needs --cache DIR")
-    result = {"compile": compile_probe, "rss": rss_probe, "steps": steps_probe}[args.what](args)
+    if args.what in ("compile", "warm-start") and not args.cache:
+        parser.error(f"{args.what} needs --cache DIR")
+    probes = {"compile": compile_probe, "warm-start": warm_start_probe, "rss": rss_probe, "steps": steps_probe}
+    result = probes[args.what](args)
     print(json.dumps(result))
     return 0
 

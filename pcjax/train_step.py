@@ -226,9 +226,29 @@ def recipe_step(*, lr: float, lr_feat: float, decay_step: int, config: StepConfi
 
 @functools.cache
 def _shared_pmap_step(frozen: bool, weight_decay: float, config: StepConfig):
-    # the update function ignores the values given here: they are read from the optimiser state
+    return jax.pmap(per_device_recipe_step(frozen, weight_decay, config), axis_name=AXIS, donate_argnums=(0, 1, 2))
+
+
+def exported_recipe_step(*, lr_feat: float, config: StepConfig, folder: str | None, weight_decay: float = 5e-4):
+    """recipe_step's step for one local device, as a pcjax.step_export.ExportedStep (traced once, then read from
+    `folder` on later starts): same inputs, outputs and donation as the pmapped one on one device."""
+    from pcjax import step_export
+
+    frozen = lr_feat == 0
+    function = per_device_recipe_step(frozen, weight_decay, config)
+    return step_export.ExportedStep(function, AXIS, ("recipe", frozen, weight_decay, config), folder)
+
+
+def per_device_recipe_step(frozen: bool, weight_decay: float, config: StepConfig):
+    """The reference recipe's step(params, state, opt_state, batch) on one device's share, with collectives over
+    AXIS: what recipe_step pmaps (and pcjax.step_export exports). Rates and decay step come from the optimiser
+    state, so only frozen-or-not and the weight decay shape the optimiser here."""
     optimizer = make_optimizer(lr=1.0, lr_feat=0.0 if frozen else 1.0, decay_step=0, weight_decay=weight_decay)
-    return pmap_train_step(optimizer, config)
+
+    def step(params, state, opt_state, batch):
+        return train_step(params, state, opt_state, batch, optimizer=optimizer, config=config, axis_name=AXIS)
+
+    return step
 
 
 # ------------------------------------------------------------------------------------------- device plumbing

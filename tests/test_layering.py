@@ -41,6 +41,7 @@ LAYERS = (
             "pcjax.fold",
             "pcjax.moco",
             "pcjax.checkpoint",
+            "pcjax.step_export",
             "pcjax.train_step",
         ),
     ),

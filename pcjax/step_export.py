@@ -1,0 +1,152 @@
+"""The one-device training step, traced once and kept on disk (`jax.export`), so that a second run skips tracing.
+
+JAX's persistent compilation cache (pcjax.platform) skips XLA's compile, but its key is computed from the lowered
+program, so every start still traces and lowers the step: 2.6-5.0 s for ResNet-50 at 224 px (benchmarks/README.md).
+`ExportedStep` traces it the first time, serialises the lowered program with `jax.export` into
+`$XDG_CACHE_HOME/pcjax/steps/` (else ~/.cache/pcjax/steps; PCJAX_COMPILATION_CACHE=0 turns this off with the
+compilation cache), and later starts deserialise it instead (about 0.3 s), then compile it (a compilation-cache hit
+from the second start on).
+
+The file's name is a digest of everything that shapes the program: pcjax's source (every .py and .cc file of the
+package), the jax and jaxlib versions, XLA_FLAGS, which dtypes run on oneDNN, the step's static options, and the
+shapes, dtypes and tree structure of its inputs. The step is the pmapped one's function (train_step.train_step with
+axis AXIS) vmapped over a device axis of 1, so its collectives are those of one pmap device; several local devices
+keep the pmapped step (jax.export does not take pmap). Needs the `flatbuffers` package (a pcjax dependency).
+"""
+
+import functools
+import hashlib
+import importlib.metadata
+import json
+import os
+from importlib import resources
+
+import jax
+
+from pcjax import onednn, platform
+from pcjax.files import atomic_write_bytes
+
+FORMAT = "pcjax-exported-step-v1"
+_ONEDNN_TARGETS = [f"pcjax_onednn_conv_{kind}" for kind in ("forward", "backward_data", "backward_weights")]
+
+
+def cache_folder(environ=None) -> str | None:
+    """Where exported steps live, or None when the compilation cache is turned off (PCJAX_COMPILATION_CACHE=0)."""
+    environ = os.environ if environ is None else environ
+    choice = environ.get(platform.CACHE_ENV)
+    if choice is not None and choice.strip().lower() in ("0", "off", "false", "no", "none", ""):
+        return None
+    return os.path.join(os.path.dirname(platform.default_cache_dir(environ)), "steps")
+
+
+@functools.cache
+def source_digest() -> str:
+    """sha256 of pcjax's source files (.py and .cc, by relative path), read once per process."""
+    digest = hashlib.sha256()
+    root = resources.files("pcjax")
+    stack = [root]
+    files = []
+    while stack:
+        folder = stack.pop()
+        for entry in folder.iterdir():
+            if entry.is_dir():
+                stack.append(entry)
+            elif entry.name.endswith((".py", ".cc")):
+                files.append(entry)
+    for entry in sorted(files, key=str):
+        digest.update(os.path.relpath(str(entry), str(root)).encode())
+        digest.update(entry.read_bytes())
+    return digest.hexdigest()
+
+
+def step_key(static: tuple, leaves, treedef) -> str:
+    """The digest naming the exported program of a step with these static options and inputs."""
+    parts = {
+        "format": FORMAT,
+        "source": source_digest(),
+        "jax": jax.__version__,
+        "jaxlib": importlib.metadata.version("jaxlib"),
+        "xla_flags": os.environ.get("XLA_FLAGS"),
+        "onednn": list(onednn.status()["dtypes"]) if jax.default_backend() == "cpu" else [],
+        "backend": jax.default_backend(),
+        "static": repr(static),
+        "tree": str(treedef),
+        "inputs": [(tuple(x.shape), str(x.dtype)) for x in leaves],
+    }
+    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:32]
+
+
+class ExportedStep:
+    """step(params, state, opt_state, batch) -> (params, state, opt_state, metrics), inputs and outputs with a
+    leading device axis of 1 (train_step.replicate / shard), params, state and opt_state donated: the program of
+    `function` (a per-device step using collectives over `axis_name`), exported on first use or read from the cache.
+    `static` names everything about `function` that its inputs do not (part of the file's name); `folder` None:
+    export every time, keep nothing."""
+
+    def __init__(self, function, axis_name: str, static: tuple, folder: str | None):
+        self._vmapped = jax.vmap(function, axis_name=axis_name)
+        self._static, self._folder = static, folder
+        self._compiled = self._carry_treedef = self._metric_names = None
+        self.source = None  # "exported" or "cache": how the program was obtained (after the first call)
+
+    def __call__(self, params, state, opt_state, batch):
+        carry = (params, state, opt_state)
+        leaves, treedef = jax.tree.flatten((*carry, batch))
+        if self._compiled is None:
+            self._prepare(leaves, treedef, len(jax.tree.leaves(carry)), jax.tree.structure(carry))
+        out = self._compiled(*leaves)
+        n = len(out) - len(self._metric_names)
+        return (*jax.tree.unflatten(self._carry_treedef, out[:n]), dict(zip(self._metric_names, out[n:], strict=True)))
+
+    def _prepare(self, leaves, treedef, num_carry: int, carry_treedef):
+        avals = [jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None)) for x in leaves]
+        key = step_key(self._static, leaves, treedef)
+        path = None if self._folder is None else os.path.join(self._folder, f"step-{key}")
+        exported, names = self._read(path) if path else (None, None)
+        if exported is None:
+            exported, names = self._export(avals, treedef, num_carry)
+            if path:
+                self._write(path, exported, names)
+            self.source = "exported"
+        else:
+            self.source = "cache"
+        self._carry_treedef, self._metric_names = carry_treedef, names
+        self._compiled = jax.jit(exported.call, donate_argnums=tuple(range(num_carry)))
+
+    def _export(self, avals, treedef, num_carry: int):
+        names = []
+
+        def flat(*leaves):
+            *carry, metrics = self._vmapped(*jax.tree.unflatten(treedef, leaves))
+            names[:] = sorted(metrics)
+            return [*jax.tree.leaves(carry), *(metrics[k] for k in names)]
+
+        checks = [jax.export.DisabledSafetyCheck.custom_call(target) for target in _ONEDNN_TARGETS]
+        step = jax.jit(flat, donate_argnums=tuple(range(num_carry)))
+        return jax.export.export(step, disabled_checks=checks)(*avals), list(names)
+
+    @staticmethod
+    def _read(path: str):
+        """(Exported, metric names) from `path` (.bin + .json), or (None, None) when absent or unreadable (a
+        damaged or foreign file is exported again and overwritten, never trusted)."""
+        try:
+            with open(path + ".json", encoding="utf-8") as f:
+                meta = json.load(f)
+            with open(path + ".bin", "rb") as f:
+                blob = f.read()
+            if meta.get("format") != FORMAT or hashlib.sha256(blob).hexdigest() != meta.get("sha256"):
+                return None, None
+            return jax.export.deserialize(bytearray(blob)), list(meta["metrics"])
+        except (OSError, ValueError, KeyError, TypeError):
+            return None, None
+
+    @staticmethod
+    def _write(path: str, exported, names) -> None:
+        blob = bytes(exported.serialize())
+        try:
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            atomic_write_bytes(path + ".bin", blob)
+            meta = {"format": FORMAT, "sha256": hashlib.sha256(blob).hexdigest(), "metrics": names}
+            atomic_write_bytes(path + ".json", json.dumps(meta).encode())
+        except OSError:  # a read-only cache folder costs the next start its trace, nothing else
+            pass
