@@ -120,13 +120,20 @@ def default_cache_dir(environ=None) -> str:
     return os.path.join(base, "pcjax", "jax")
 
 
+def compilation_cache_off(environ=None) -> bool:
+    """Whether PCJAX_COMPILATION_CACHE turns pcjax's caches off (0, off, ..., or empty)."""
+    environ = os.environ if environ is None else environ
+    choice = environ.get(CACHE_ENV)
+    return choice is not None and choice.strip().lower() in (*_OFF, "")
+
+
 def configure_compilation_cache(environ=None) -> str:
     """Point JAX's persistent compilation cache at pcjax's folder unless the user chose one or turned it off.
     Returns "off", "user: DIR" or the folder used."""
     environ = os.environ if environ is None else environ
-    choice = environ.get(CACHE_ENV)
-    if choice is not None and choice.strip().lower() in (*_OFF, ""):
+    if compilation_cache_off(environ):
         return "off"
+    choice = environ.get(CACHE_ENV)
     if environ.get("JAX_COMPILATION_CACHE_DIR"):
         return f"user: {environ['JAX_COMPILATION_CACHE_DIR']}"
     path = os.path.expanduser(choice) if choice else default_cache_dir(environ)

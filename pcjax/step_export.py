@@ -33,8 +33,7 @@ _ONEDNN_TARGETS = [f"pcjax_onednn_conv_{kind}" for kind in ("forward", "backward
 def cache_folder(environ=None) -> str | None:
     """Where exported steps live, or None when the compilation cache is turned off (PCJAX_COMPILATION_CACHE=0)."""
     environ = os.environ if environ is None else environ
-    choice = environ.get(platform.CACHE_ENV)
-    if choice is not None and choice.strip().lower() in ("0", "off", "false", "no", "none", ""):
+    if platform.compilation_cache_off(environ):
         return None
     return os.path.join(os.path.dirname(platform.default_cache_dir(environ)), "steps")
 

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import multihost_utils
 
-from pcjax import checkpoint, datasets, evaluation, model, onednn, report
+from pcjax import checkpoint, datasets, evaluation, model, onednn, report, step_export
 from pcjax import train_step as ts
 from pcjax.cli import check_outputs_apart as apart
 from pcjax.config import TrainConfig, flag_of
@@ -313,13 +313,6 @@ def _usable(rows, what: str, config: TrainConfig, root: str, table_path: str, lo
     return tables.rows_take(rows, check.usable), check.counts
 
 
-def step_folder() -> str | None:
-    """Where the exported train step is kept (pcjax.step_export.cache_folder)."""
-    from pcjax import step_export
-
-    return step_export.cache_folder()
-
-
 def setup(
     config: TrainConfig, log: RunLog, stop: StopSignals, resume: bool = False, resume_anyway: bool = False
 ) -> tuple:
@@ -346,7 +339,9 @@ def setup(
         lr=config.lr, lr_feat=config.lr_feat, decay_step=decay_step, config=config.step_config()
     )
     if len(devices) == 1 and process_count == 1:  # a program jax.export can keep, so later starts skip the trace
-        p_step = ts.exported_recipe_step(lr_feat=config.lr_feat, config=config.step_config(), folder=step_folder())
+        p_step = ts.exported_recipe_step(
+            lr_feat=config.lr_feat, config=config.step_config(), folder=step_export.cache_folder()
+        )
     opt_state = optimizer.init(params)
 
     step, last_saved = 0, checkpoint.latest(config.run_folder) if resume else None
