@@ -105,3 +105,42 @@ def test_differences_pair_runs_by_seed_when_some_are_not_finished():
     assert (mean, n) == (pytest.approx(0.3), 1) and np.isnan(se)
     table = ablation.aggregate(results)
     assert "angle + PoseNCE sqrt" not in table and table["angle only"]["novel"]["acc30"] == (0.4, 0.0, 1)
+
+
+def test_parts_share_the_plan_without_overlap_and_cover_it():
+    plan = ablation.run_configs(RECIPES["demo"], "out", seeds=2)
+    parts = [ablation.plan_part(plan, (k, 3)) for k in range(3)]
+    folders = [config.run_folder for part in parts for _, _, config in part]
+    assert sorted(folders) == sorted(config.run_folder for _, _, config in plan) and len(set(folders)) == len(plan)
+    with pytest.raises(ValueError, match="0 <= K < N"):
+        ablation.plan_part(plan, (2, 2))
+
+
+def test_two_parts_train_every_run_once_and_the_last_report_has_them_all(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(training, "train", fake_train(calls))
+    for k in (0, 1):
+        table = ablation.run_ablation(RECIPES["demo"], str(tmp_path), seeds=1, say=lambda text: None, part=(k, 2))
+    assert len(calls) == len(ablation.VARIANTS) == len({folder for folder, _ in calls})
+    assert list(table) == list(ablation.VARIANTS)
+
+
+def test_part_option_parses_k_of_n_and_refuses_the_rest(capsys):
+    from pcjax.experiments.ablation.__main__ import main, part_of
+
+    assert part_of("1/2") == (1, 2)
+    for text in ("2/2", "1", "a/2", "-1/2"):
+        with pytest.raises(SystemExit):
+            main(["--part", text, "--report-only"])
+        assert "--part" in capsys.readouterr().err
+
+
+def test_last_epochs_range_is_the_spread_of_the_last_three_validation_figures(tmp_path):
+    config = dataclasses.replace(RECIPES["demo"], out=str(tmp_path))
+    os.makedirs(config.run_folder, exist_ok=True)
+    rows = [{"kind": "epoch", "epoch": e, "val_acc30": v} for e, v in enumerate([0.1, 0.5, 0.62, 0.60, 0.61], 1)]
+    rows.insert(2, {"kind": "step", "loss": 1.0})
+    with open(os.path.join(config.run_folder, "metrics.jsonl"), "w") as f:
+        f.writelines(json.dumps(r) + "\n" for r in rows)
+    assert ablation.last_epochs_range(config) == pytest.approx(0.02)
+    assert np.isnan(ablation.last_epochs_range(config, epochs=6))

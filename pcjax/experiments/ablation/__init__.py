@@ -2,16 +2,22 @@
 
     python -m pcjax.experiments.ablation --out runs/ablation            # 6 variants x 5 seeds of the demo recipe
     python -m pcjax.experiments.ablation --out runs/ablation --quick    # 1 seed, 2 epochs: a check that it runs
+    taskset -c 0 python -m pcjax.experiments.ablation --part 0/2 &      # two processes share the runs,
+    taskset -c 1 python -m pcjax.experiments.ablation --part 1/2 &      # one per core
 
 Every variant trains from the same recipe (the demo's, `pcjax.config.RECIPES["demo"]`, at its full length unless
 --epochs shortens it, the lr step moved in proportion; or --recipe) on the same data for the same number of steps,
 and is evaluated on the dataset's groups (procedural: base classes on held-out instances, and novel classes).
 Runs go to OUT/runs/<variant>-seed<k>/ (each a normal training run folder: logs, curves.png, eval.json); an
 interrupted ablation started again continues the unfinished run from its newest checkpoint and skips the finished
-ones; --seeds can grow between calls.
+ones; --seeds can grow between calls. --part K/N trains only runs K, K+N, K+2N, ... of the plan, so that N processes
+share one ablation folder (on 2 cores, two processes pinned to one core each train 1.3x as many 32 px ResNet-18
+steps per second as one process on both); each writes the report of every run finished so far when its part ends.
 Writes OUT/ablation.md (Acc30 / MedErr per group, mean ± standard deviation over seeds, each variant's difference
 to the angle-only runs of the same seeds with its standard error, beside the paper's Table 5), OUT/ablation.json,
-OUT/ablation.png (bars with error bars) and OUT/curves.png (every run's validation Acc30 per epoch).
+OUT/ablation.png (bars with error bars) and OUT/curves.png (every run's validation Acc30 per epoch); the table's
+"last 3 epochs" column is the largest range (max − min) of validation Acc30 over a run's last three epochs among the
+variant's runs: the convergence check.
 """
 
 import dataclasses
@@ -120,9 +126,10 @@ def difference_cell(mean: float, se: float, n: int) -> str:
     return f"{mean:+.3f} ± {se:.3f}" if n > 1 else f"{mean:+.3f} ({n} seed)"
 
 
-def markdown(table: dict, paper: dict, heading: str, results: dict | None = None) -> str:
+def markdown(table: dict, paper: dict, heading: str, results: dict | None = None, ranges: dict | None = None) -> str:
     """The ablation table: Acc30 and MedErr per group (mean ± std over seeds), the Acc30 difference to the angle-only
-    runs of the same seeds (± its standard error) on the last group, beside the paper's Table 5."""
+    runs of the same seeds (± its standard error) on the last group, the largest last-3-epoch range of validation
+    Acc30 among the variant's runs ({variant: range}, `ranges`; the convergence check), beside the paper's Table 5."""
     columns = paper.get("columns", [])
     groups = list(dict.fromkeys(g for v in table.values() for g in v))
     last = groups[-1] if groups else ""
@@ -132,10 +139,10 @@ def markdown(table: dict, paper: dict, heading: str, results: dict | None = None
         "",
         "| variant | seeds | "
         + " | ".join(f"{g} Acc30 | {g} MedErr (°)" for g in groups)
-        + f" | {last} Acc30 − angle only (± SE) | "
+        + f" | {last} Acc30 − angle only (± SE) | val Acc30 range, last 3 epochs | "
         + " | ".join(f"paper {c.replace('_', ' ')}" for c in columns)
         + " |",
-        "|" + " --- |" * (3 + 2 * len(groups) + len(columns)),
+        "|" + " --- |" * (4 + 2 * len(groups) + len(columns)),
     ]
     for variant, by_group in table.items():
         cells = []
@@ -146,6 +153,8 @@ def markdown(table: dict, paper: dict, heading: str, results: dict | None = None
                 cells.append(f"{mean:{spec}} ± {std:{spec}}")
         mean, se, n = diffs.get(variant, (float("nan"), float("nan"), 0))
         cells.append("–" if variant == BASELINE else difference_cell(mean, se, n))
+        spread = (ranges or {}).get(variant, float("nan"))
+        cells.append("–" if np.isnan(spread) else f"{spread:.3f}")
         row = paper.get(VARIANTS[variant][1] or "", [None] * len(columns))
         cells += ["–" if v is None else f"{v:g}" for v in row]
         lines.append(f"| {variant} | {seeds} | " + " | ".join(cells) + " |")
@@ -209,6 +218,25 @@ def curves_plot(path: str, plan: list, names=VARIANTS) -> None:
     save_figure_png(fig, path)
 
 
+def plan_part(plan: list, part: tuple) -> list:
+    """Runs K, K+N, K+2N, ... of `plan` for part=(K, N): the share of one of N processes."""
+    k, n = part
+    if not 0 <= k < n:
+        raise ValueError(f"--part K/N needs 0 <= K < N, got {k}/{n}")
+    return plan[k::n]
+
+
+def last_epochs_range(config: configs.TrainConfig, epochs: int = 3) -> float:
+    """max − min of validation Acc30 (all validation classes) over the run's last `epochs` epochs (metrics.jsonl);
+    NaN where the run has fewer."""
+    from pcjax.runlog import read_jsonl
+
+    path = os.path.join(config.run_folder, "metrics.jsonl")
+    rows = [r for r in read_jsonl(path) if r.get("kind") == "epoch"] if os.path.isfile(path) else []
+    values = [r["val_acc30"] for r in rows[-epochs:] if "val_acc30" in r]
+    return float(np.ptp(values)) if len(values) == epochs else float("nan")
+
+
 def train_unfinished(plan: list, say=print) -> None:
     """Train every run of `plan` [(name, seed, TrainConfig)] that has no eval.json yet, resuming an interrupted
     one from its newest checkpoint."""
@@ -240,16 +268,28 @@ def finished_results(plan: list) -> tuple:
     return results, missing
 
 
-def run_ablation(base: configs.TrainConfig, out: str, seeds: int, say=print, train: bool = True) -> dict:
-    """Train every unfinished run of the plan (resuming an interrupted one), then write the table and plots.
-    train=False writes them from the finished runs only, naming the missing ones under the table (a partial
-    ablation). Returns the aggregated table."""
+def largest_ranges(plan: list) -> dict:
+    """{name: the largest last_epochs_range among its finished runs} (NaN where none has three epochs)."""
+    ranges = {}
+    for name, _, config in plan:
+        if is_finished(config):
+            ranges.setdefault(name, []).append(last_epochs_range(config))
+    return {name: max((v for v in values if not np.isnan(v)), default=float("nan")) for name, values in ranges.items()}
+
+
+def run_ablation(
+    base: configs.TrainConfig, out: str, seeds: int, say=print, train: bool = True, part: tuple = (0, 1)
+) -> dict:
+    """Train every unfinished run of the plan (resuming an interrupted one; only this process's share of it with
+    part=(K, N), plan_part), then write the table and plots of every finished run. train=False writes them from
+    the finished runs only, naming the missing ones under the table (a partial ablation). Returns the aggregated
+    table."""
     from pcjax import evaluation
     from pcjax.files import atomic_write_bytes, atomic_write_json
 
     plan = run_configs(base, out, seeds)
     if train:
-        train_unfinished(plan, say)
+        train_unfinished(plan_part(plan, part), say)
     results, missing = finished_results(plan)
     table = aggregate(results)
     paper = evaluation.read_paper_tables().get("ablation_loss", {})
@@ -258,7 +298,7 @@ def run_ablation(base: configs.TrainConfig, out: str, seeds: int, say=print, tra
         + (f" ({base.steps} steps)" if base.steps else "")
         + f", {seeds} seed(s) per variant; paper: Pascal3D+ and Pix3D (Table 5)."
     )
-    text = markdown(table, paper, heading, results)
+    text = markdown(table, paper, heading, results, largest_ranges(plan))
     if missing:
         text += f"\nNot run yet ({len(missing)} of {len(plan)} runs): " + "; ".join(missing) + ".\n"
     atomic_write_bytes(os.path.join(out, "ablation.md"), text.encode())

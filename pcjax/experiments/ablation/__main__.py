@@ -1,11 +1,20 @@
 """The command line of pcjax.experiments.ablation (usage in its docstring): the loss ablation, run or reported."""
 
+import argparse
 import os
 import sys
 
 from pcjax import config as configs
 from pcjax.cli import OneLineParser, int_at_least
 from pcjax.experiments import ablation
+
+
+def part_of(text: str) -> tuple:
+    """argparse type of --part: "K/N" -> (K, N) with 0 <= K < N."""
+    k, slash, n = text.partition("/")
+    if not (slash and k.isdigit() and n.isdigit() and 0 <= int(k) < int(n)):
+        raise argparse.ArgumentTypeError(f"expected K/N with 0 <= K < N, got {text!r}")
+    return int(k), int(n)
 
 
 def main(argv=None) -> int:
@@ -20,6 +29,12 @@ def main(argv=None) -> int:
         "--quick", action="store_true", help=f"1 seed, {ablation.QUICK_EPOCHS} epochs: a check that it runs"
     )
     parser.add_argument(
+        "--part",
+        type=part_of,
+        default=(0, 1),
+        help="K/N: train only runs K, K+N, ... of the plan (N processes share the folder; default 0/1: all)",
+    )
+    parser.add_argument(
         "--report-only", action="store_true", help="train nothing: the table and plots of the finished runs so far"
     )
     args = parser.parse_args(argv)
@@ -30,7 +45,7 @@ def main(argv=None) -> int:
         parser.error("--seeds and --epochs must be >= 1")
     base = ablation.with_epochs(recipe, epochs)
     try:
-        ablation.run_ablation(base, args.out, seeds, train=not args.report_only)
+        ablation.run_ablation(base, args.out, seeds, train=not args.report_only, part=args.part)
     except (ValueError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
