@@ -247,3 +247,16 @@ def settings() -> dict:
     """What configure() did: {"xla_flags": status, "compilation_cache": folder or status}, plus the XLA_FLAGS and
     the CPU the process runs with."""
     return {**_settings, "XLA_FLAGS": os.environ.get("XLA_FLAGS"), "allocator": allocator(), "cpu": cpu_info()}
+
+
+def process_age_s(stat_path: str = "/proc/self/stat", uptime_path: str = "/proc/uptime") -> float | None:
+    """Seconds since this process was created (its fork: an exec, such as preload_allocator's, keeps the clock
+    running), from Linux's /proc at its 10 ms resolution; None where /proc does not tell."""
+    try:
+        with open(stat_path) as f:
+            fields = f.read().rsplit(")", 1)[1].split()  # the command name, in parentheses, may hold spaces
+        with open(uptime_path) as f:
+            uptime_s = float(f.read().split()[0])
+        return max(uptime_s - int(fields[19]) / os.sysconf("SC_CLK_TCK"), 0.0)  # field 22, starttime, in ticks
+    except (OSError, ValueError, IndexError):
+        return None

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import multihost_utils
 
-from pcjax import checkpoint, datasets, evaluation, model, onednn, report, step_export
+from pcjax import checkpoint, datasets, evaluation, model, onednn, platform, report, step_export
 from pcjax import train_step as ts
 from pcjax.cli import check_outputs_apart as apart
 from pcjax.config import TrainConfig, flag_of
@@ -342,7 +342,7 @@ def setup(
         p_step = ts.exported_recipe_step(
             lr_feat=config.lr_feat, config=config.step_config(), folder=step_export.cache_folder()
         )
-    opt_state = optimizer.init(params)
+    opt_state = jax.jit(optimizer.init)(params)  # one compiled program, not an eager zeros_like per leaf shape
 
     step, last_saved = 0, checkpoint.latest(config.run_folder) if resume else None
     if resume and last_saved is None:
@@ -370,6 +370,7 @@ def setup(
         f"PoseNCE κ={config.pose_nce} τ={config.tau} {config.step_config().weighting}, {config.precision}"
     )
     log.record({"kind": "config", "step": step, **config.as_dict()})
+    setup_done_s = platform.process_age_s()
     progress = Progress(
         total_steps * config.bs, label="training", every_s=config.log_every, skip_first=True,
         enabled=process_index == 0,
@@ -390,7 +391,7 @@ def setup(
         devices=devices,
         process_index=process_index,
         process_count=process_count,
-        p_step=p_step,
+        p_step=announcing_first_call(p_step, lambda: log_start(log, setup_done_s)),
         rng_data=jax.random.key_data(key).tolist(),
         paper=paper,
         left_out=left_out,
@@ -400,6 +401,36 @@ def setup(
         start_time=time.perf_counter(),
     )
     return fixed, State(step=step, replicated=ts.replicate((params, state, opt_state), devices), last_saved=last_saved)
+
+
+def announcing_first_call(step, announce):
+    """`step` that calls announce() once, when its first call returns: the first step dispatched (its program read
+    or traced, loaded or compiled, and enqueued), which is where a start ends."""
+    called = False
+
+    def call(*args):
+        nonlocal called
+        out = step(*args)
+        if not called:
+            called = True
+            announce()
+        return out
+
+    return call
+
+
+def log_start(log: RunLog, setup_done_s: float | None) -> None:
+    """Log and record how long the start took, in seconds since the process was created (platform.process_age_s):
+    to the end of setup (imports, data tables, model) and to the first step dispatched."""
+    first_step_s = platform.process_age_s()
+    if first_step_s is None or setup_done_s is None:
+        return
+    log.info(
+        f"first step dispatched {first_step_s:.1f} s after the process started (setup done at {setup_done_s:.1f} s)"
+    )
+    log.record(
+        {"kind": "start", "setup_done_s": round(setup_done_s, 2), "first_step_dispatched_s": round(first_step_s, 2)}
+    )
 
 
 def check_resumable(meta: dict, config: TrainConfig, per_epoch: int, path: str) -> None:

@@ -115,3 +115,23 @@ def test_a_fresh_interpreter_starts_again_under_the_allocator_once():
     assert done.returncode == 0, done.stderr
     # the first start prints "started" and is replaced; the second prints it again, then its allocator
     assert done.stdout.split() == ["started", "started", INSTALLED[0], "set", "True"], done.stdout
+
+
+def test_process_age_reads_the_start_tick_after_a_command_name_with_spaces_and_parentheses(tmp_path):
+    ticks = os.sysconf("SC_CLK_TCK")
+    fields = ["S", *["0"] * 18, str(50 * ticks)]  # field 3 (state) to field 22 (starttime): started at 50 s uptime
+    (tmp_path / "stat").write_text("4242 (my (odd) name) " + " ".join(fields) + " 0 0\n")
+    (tmp_path / "uptime").write_text("62.50 100.00\n")
+    age = platform.process_age_s(str(tmp_path / "stat"), str(tmp_path / "uptime"))
+    assert age == pytest.approx(12.5)
+    assert platform.process_age_s(str(tmp_path / "missing"), str(tmp_path / "uptime")) is None
+    (tmp_path / "stat").write_text("4242 (truncated")
+    assert platform.process_age_s(str(tmp_path / "stat"), str(tmp_path / "uptime")) is None
+
+
+@pytest.mark.skipif(not os.path.isfile("/proc/self/stat"), reason="Linux /proc only")
+def test_process_age_of_this_process_and_of_a_new_one():
+    own = platform.process_age_s()
+    code = "import time; from pcjax import platform; time.sleep(0.3); print(platform.process_age_s())"
+    fresh = float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
+    assert 0.3 <= fresh < 30 and own > fresh  # this test process started before the one it spawned

@@ -121,3 +121,12 @@ def test_the_cache_folder_follows_the_compilation_cache_setting(tmp_path):
     assert step_export.cache_folder(env) == os.path.join(str(tmp_path), "pcjax", "steps")
     assert step_export.cache_folder({**env, "PCJAX_COMPILATION_CACHE": "0"}) is None
     assert len(step_export.source_digest()) == 64
+
+
+def test_the_start_is_announced_once_after_the_first_call_returns():
+    from pcjax.training import announcing_first_call
+
+    events = []
+    step = announcing_first_call(lambda x: events.append(("step", x)) or x + 1, lambda: events.append("announced"))
+    assert [step(1), step(2), step(3)] == [2, 3, 4]
+    assert events == [("step", 1), "announced", ("step", 2), ("step", 3)]
