@@ -45,6 +45,8 @@ _HANDLERS = {
 _TARGET_PREFIX = "pcjax_onednn_conv_"
 DTYPES = (np.dtype(np.float32), np.dtype(jax.numpy.bfloat16))
 BF16_ISAS = ("amx_bf16", "avx512_bf16")  # /proc/cpuinfo's names, in oneDNN's order of preference
+# oneDNN's avx512_core, the least on which its 2.x releases have bfloat16 convolutions (emulated): F, BW, VL, DQ
+AVX512_CORE = ("avx512f", "avx512bw", "avx512vl", "avx512dq")
 _OFF, _ON = ("0", "off", "false", "no"), ("1", "on", "true", "yes", "required")
 
 
@@ -145,6 +147,14 @@ def bf16_isa() -> str | None:
 
 
 @functools.cache
+def bf16_kernels() -> bool:
+    """Whether oneDNN has bfloat16 convolutions for this CPU at all: natively (bf16_isa) or emulated on AVX-512
+    (AVX512_CORE). An AVX2-only CPU has none: oneDNN cannot make the primitive, and the handlers refuse bfloat16."""
+    flags = set(platform.cpu_info()["flags"])
+    return any(isa in flags for isa in BF16_ISAS) or all(flag in flags for flag in AVX512_CORE)
+
+
+@functools.cache
 def status() -> dict:
     """{"mode", "enabled", "version" ("2.6.3"), "library" (path), "reason" (why not enabled, else None),
     "bf16_isa" (see bf16_isa), "dtypes" (the activation dtypes nn.conv2d sends here, by name)}. Building happens
@@ -181,6 +191,11 @@ def _call(name: str, out_shape, a, b, stride: int, padding: int):
     if a.dtype not in DTYPES or b.dtype != a.dtype:
         raise TypeError(
             f"pcjax.onednn {name}: operands {a.dtype} and {b.dtype}; expected both float32 or both bfloat16"
+        )
+    if a.dtype != np.float32 and not bf16_kernels():
+        raise TypeError(
+            f"pcjax.onednn {name}: oneDNN has no bfloat16 convolution for this CPU (it needs AVX-512 or a bfloat16 "
+            "instruction set); use float32 here, or nn.conv2d, which sends bfloat16 to XLA's kernels on this CPU"
         )
     target = _TARGET_PREFIX + name
     result = jax.ShapeDtypeStruct(out_shape, a.dtype)

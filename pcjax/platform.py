@@ -48,7 +48,8 @@ def cpu_info() -> dict:
                     flags = set(value.split())
     except OSError:
         pass
-    interesting = ("avx2", "fma", "avx512f", "avx512_bf16", "avx512_fp16", "avx512_vnni", "amx_bf16", "amx_tile")
+    interesting = ("avx2", "fma", "avx512f", "avx512bw", "avx512vl", "avx512dq", "avx512_bf16", "avx512_fp16",
+                   "avx512_vnni", "amx_bf16", "amx_tile")  # fmt: skip
     return {"model": model, "cores": os.cpu_count() or 1, "flags": [f for f in interesting if f in flags]}
 
 

@@ -51,7 +51,10 @@ def pytest_terminal_summary(terminalreporter):
         return
     if status["enabled"]:
         dtypes = " and ".join(status["dtypes"])
-        terminalreporter.write_line(f"oneDNN: {status['version']} ({status['library']}), {dtypes} convolutions")
+        no_bf16 = "" if onednn.bf16_kernels() else "; none in bfloat16 for this CPU (AVX2 only): those tests skipped"
+        terminalreporter.write_line(
+            f"oneDNN: {status['version']} ({status['library']}), {dtypes} convolutions{no_bf16}"
+        )
         return
     skipped = [r for r in terminalreporter.stats.get("skipped", []) if ONEDNN_SKIP_PREFIX in str(r.longrepr)]
     terminalreporter.write_line(

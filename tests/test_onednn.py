@@ -13,7 +13,7 @@ import pytest
 
 from pcjax import nn, onednn
 from tests.support.cli_runs import REPO
-from tests.support.conv_checks import assert_close, needs_onednn
+from tests.support.conv_checks import assert_close, needs_onednn, needs_onednn_bf16
 
 
 def test_mode_reads_the_setting_and_refuses_unknown_values():
@@ -112,6 +112,7 @@ BF16_RTOL, BF16_ATOL = 2.0**-8, 1e-4
 
 
 @needs_onednn
+@needs_onednn_bf16
 @pytest.mark.parametrize(
     ("n", "hw", "c_in", "c_out", "kernel", "stride", "padding"),
     [(2, 9, 16, 32, 3, 1, 1), (2, 12, 32, 16, 3, 2, 1), (2, 15, 3, 16, 7, 2, 3), (3, 6, 24, 40, 1, 1, 0)],
@@ -143,6 +144,19 @@ def test_the_handlers_refuse_mixed_or_unsupported_types():
         onednn.conv2d(x, w, 1, 1)
     with pytest.raises(TypeError, match="float16"):
         onednn.conv2d(x.astype(jnp.float16), w.astype(jnp.float16), 1, 1)
+
+
+@needs_onednn
+def test_bfloat16_is_refused_in_one_line_where_onednn_has_no_bfloat16_kernels(monkeypatch):
+    """An AVX2-only CPU: oneDNN 2.x cannot make a bfloat16 convolution, so the call is refused before the handler
+    (whose own error says only "could not create a primitive descriptor iterator")."""
+    for flags, has in ((["avx2", "fma"], False), (["avx2", *onednn.AVX512_CORE], True), (["avx512_bf16"], True)):
+        monkeypatch.setattr(onednn.platform, "cpu_info", lambda flags=flags: {"flags": flags})
+        assert onednn.bf16_kernels.__wrapped__() == has, flags
+    monkeypatch.setattr(onednn, "bf16_kernels", lambda: False)
+    x, w = jnp.ones((1, 8, 8, 4), jnp.bfloat16), jnp.ones((3, 3, 4, 6), jnp.bfloat16)
+    with pytest.raises(TypeError, match="oneDNN has no bfloat16 convolution for this CPU"):
+        onednn.conv2d(x, w, 1, 1)
 
 
 def test_bfloat16_goes_to_onednn_only_with_a_native_bfloat16_instruction_set(monkeypatch):

@@ -14,7 +14,7 @@ from pcjax import train_step as ts
 from pcjax.data import loader
 from reference.torch_models import random_head, random_resnet
 from reference.torch_recipe import torch_batch, torch_step, torch_trees
-from tests.support.conv_checks import needs_onednn
+from tests.support.conv_checks import needs_onednn, needs_onednn_bf16
 from tests.support.jaxprs import PRODUCTS, all_eqns
 
 ARCH, SIZE, B = "resnet18", 32, 4
@@ -354,7 +354,7 @@ def group_cosines(got, want):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("convolutions", ["default", pytest.param("onednn", marks=needs_onednn)])
+@pytest.mark.parametrize("convolutions", ["default", pytest.param("onednn", marks=[needs_onednn, needs_onednn_bf16])])
 def test_bf16_step_matches_torch_autocast_on_loss_and_gradient_directions(convolutions, monkeypatch):
     """pcjax's bf16 gradient against torch's CPU bf16 autocast step (reference/torch_recipe.torch_step) on the same
     weights and batch, with bf16 convolutions on this machine's default path or forced onto oneDNN's bf16 kernels

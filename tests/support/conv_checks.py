@@ -8,6 +8,10 @@ from pcjax import onednn
 
 ONEDNN_SKIP_PREFIX = "oneDNN extension not used"
 needs_onednn = pytest.mark.skipif(not onednn.enabled(), reason=f"{ONEDNN_SKIP_PREFIX}: {onednn.status()['reason']}")
+# oneDNN's bfloat16 kernels exist on AVX-512 and bf16-ISA CPUs only (onednn.bf16_kernels); not a oneDNN-missing skip
+needs_onednn_bf16 = pytest.mark.skipif(
+    not onednn.bf16_kernels(), reason="oneDNN has no bfloat16 convolution for this CPU (AVX2 only)"
+)
 
 
 def assert_close(got, want, tol):
