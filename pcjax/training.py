@@ -425,12 +425,9 @@ def log_start(log: RunLog, setup_done_s: float | None) -> None:
     first_step_s = platform.process_age_s()
     if first_step_s is None or setup_done_s is None:
         return
-    log.info(
-        f"first step dispatched {first_step_s:.1f} s after the process started (setup done at {setup_done_s:.1f} s)"
-    )
-    log.record(
-        {"kind": "start", "setup_done_s": round(setup_done_s, 2), "first_step_dispatched_s": round(first_step_s, 2)}
-    )
+    setup_done_s, first_step_s = round(setup_done_s, 1), round(first_step_s, 1)  # /proc counts in 10 ms ticks
+    log.info(f"first step dispatched {first_step_s} s after the process started (setup done at {setup_done_s} s)")
+    log.record({"kind": "start", "setup_done_s": setup_done_s, "first_step_dispatched_s": first_step_s})
 
 
 def check_resumable(meta: dict, config: TrainConfig, per_epoch: int, path: str) -> None:

@@ -43,7 +43,8 @@ def test_two_processes_train_like_one_process_with_two_devices(tmp_path, tmp_pat
 
     assert "2 process(es) x 1 cpu device(s)" in (tmp_path / "multi" / "train.log").read_text()
     assert "epoch" not in (tmp_path / "p1.log").read_text()  # process 1 prints no progress or logs
-    assert len(records(tmp_path / "multi")) == 1 + STEPS  # one config record and one per step: process 0's only
+    # one config record, one start record and one per step: process 0's only
+    assert [r["kind"] for r in records(tmp_path / "multi")] == ["config", "start", *["step"] * STEPS]
     from safetensors.numpy import load_file
 
     want = load_file(os.path.join(checkpoint.latest(tmp_path / "one"), checkpoint.ARRAYS))

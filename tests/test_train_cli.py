@@ -133,7 +133,7 @@ def test_demo_path_reports_seen_and_unseen_classes_and_evaluate_reads_its_weight
     assert len(epochs) == 1 and {"train_loss", "train_acc30", "val_acc30", "val_mederr"} <= set(epochs[0])
     (start,) = [r for r in records if r["kind"] == "start"]  # the parts of the start, seconds since the fork
     assert 0 < start["setup_done_s"] <= start["first_step_dispatched_s"] < 600
-    assert f"first step dispatched {start['first_step_dispatched_s']:.1f} s after the process started" in console
+    assert f"first step dispatched {start['first_step_dispatched_s']} s after the process started" in console
     report = json.loads((out / "eval.json").read_text())
     assert set(report["groups"]) == {"seen", "unseen"}
     assert set(report["groups"]["unseen"]["summary"]["classes"]) <= set(synthetic.UNSEEN_CLASSES)
