@@ -144,3 +144,26 @@ def test_last_epochs_range_is_the_spread_of_the_last_three_validation_figures(tm
         f.writelines(json.dumps(r) + "\n" for r in rows)
     assert ablation.last_epochs_range(config) == pytest.approx(0.02)
     assert np.isnan(ablation.last_epochs_range(config, epochs=6))
+
+
+def test_a_signal_stops_the_ablation_in_one_line_and_the_same_command_continues(tmp_path, monkeypatch, capsys):
+    import signal
+
+    from pcjax.experiments.ablation.__main__ import main
+
+    calls = []
+    finishing = fake_train(calls)
+
+    def interrupted_second_run(config, log, resume=False):
+        if len(calls) == 1:
+            calls.append((config.run_folder, resume))
+            raise training.Interrupted(signal.SIGTERM, "stopped after step 3 of 9")
+        return finishing(config, log, resume)
+
+    monkeypatch.setattr(training, "train", interrupted_second_run)
+    assert main(["--out", str(tmp_path), "--seeds", "1"]) == 143
+    err = capsys.readouterr().err
+    assert len(calls) == 2 and "ablation: stopped in" in err and "continues from its newest checkpoint" in err
+    assert "Traceback" not in err
+    assert main(["--out", str(tmp_path), "--seeds", "1"]) == 0  # the interrupted run again, then the rest
+    assert calls[2][0] == calls[1][0] and len(calls) == 1 + len(ablation.VARIANTS)

@@ -237,9 +237,20 @@ def last_epochs_range(config: configs.TrainConfig, epochs: int = 3) -> float:
     return float(np.ptp(values)) if len(values) == epochs else float("nan")
 
 
+class Stopped(Exception):
+    """A run of the ablation ended without finishing (a signal, a non-finite loss, bad input: its run log says
+    which, in one line); `exit_code` is train.py's status for it (docs/failures.md)."""
+
+    def __init__(self, exit_code: int, run_folder: str):
+        super().__init__(
+            f"stopped in {run_folder} (status {exit_code}); the same command continues from its newest checkpoint"
+        )
+        self.exit_code = exit_code
+
+
 def train_unfinished(plan: list, say=print) -> None:
     """Train every run of `plan` [(name, seed, TrainConfig)] that has no eval.json yet, resuming an interrupted
-    one from its newest checkpoint."""
+    one from its newest checkpoint. Raises Stopped at the first run that does not finish; the later runs wait."""
     from pcjax import training
     from pcjax.runlog import RunLog, format_duration
 
@@ -250,9 +261,13 @@ def train_unfinished(plan: list, say=print) -> None:
         say(f"[{k}/{len(plan)}] {name}, seed {seed} -> {config.run_folder}")
         log = RunLog(config.run_folder, True)
         try:
-            training.train(config, log, resume=True)
+            status = training.exit_status(
+                lambda c=config, g=log: training.train(c, g, resume=True), log, config.run_folder
+            )
         finally:
             log.close()
+        if status:
+            raise Stopped(status, config.run_folder)
         say(f"  {format_duration(time.perf_counter() - started)} elapsed")
 
 

@@ -46,6 +46,9 @@ def main(argv=None) -> int:
     base = ablation.with_epochs(recipe, epochs)
     try:
         ablation.run_ablation(base, args.out, seeds, train=not args.report_only, part=args.part)
+    except ablation.Stopped as stopped:
+        print(f"ablation: {stopped}", file=sys.stderr)
+        return stopped.exit_code
     except (ValueError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
