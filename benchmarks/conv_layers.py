@@ -1,9 +1,11 @@
-"""Where a ResNet-50 train step's time goes on the CPU: its convolution shapes one by one, forward and backward,
+"""Where a ResNet train step's time goes on the CPU: its convolution shapes one by one, forward and backward,
 pcjax's paths against PyTorch (channels_last, the faster torch layout on the CPU), same inputs, same process.
 
-    python -m benchmarks.conv_layers [--batch 32] [--reps 5] [--precision bf16]
+    python -m benchmarks.conv_layers [--net resnet50-224] [--batch 32] [--reps 5] [--precision bf16]
 
-Rows are the distinct convolutions of ResNet-50 at 224 px (torchvision v1.5 layout: the stride sits on the 3x3);
+Rows are the distinct convolutions of ResNet-50 at 224 px (torchvision v1.5 layout: the stride sits on the 3x3), or
+with --net resnet18-32 those of the demo's ResNet-18 at 32 px (its train step's encoder sees 128 images: 32
+originals x 3 pose views + 32 positives);
 per row the median milliseconds of the forward pass and of the backward pass (both gradients, d/dx and d/dweight)
 for every pcjax path that applies ("xla": lax.conv_general_dilated; "onednn": pcjax.onednn, where it builds; "dot":
 1x1 as slice + matmul; "patches": shifted slices + matmul) and for torch. The path pcjax picks on this backend is
@@ -20,7 +22,7 @@ import numpy as np
 from reference.timing import median_seconds
 
 # (input side, C_in, C_out, kernel, stride): the convolutions that carry ResNet-50's FLOPs at 224 px
-LAYERS = (
+RESNET50_224 = (
     (224, 3, 64, 7, 2),
     (56, 64, 64, 3, 1),
     (28, 128, 128, 3, 1),
@@ -33,6 +35,21 @@ LAYERS = (
     (14, 1024, 256, 1, 1),
     (56, 256, 512, 1, 2),
 )
+# every distinct convolution of ResNet-18 at 32 px (maps 16, 8, 4, 2, 1 after the stem's stride and the max pool)
+RESNET18_32 = (
+    (32, 3, 64, 7, 2),
+    (8, 64, 64, 3, 1),
+    (8, 64, 128, 3, 2),
+    (4, 128, 128, 3, 1),
+    (8, 64, 128, 1, 2),
+    (4, 128, 256, 3, 2),
+    (2, 256, 256, 3, 1),
+    (4, 128, 256, 1, 2),
+    (2, 256, 512, 3, 2),
+    (1, 512, 512, 3, 1),
+    (2, 256, 512, 1, 2),
+)
+NETS = {"resnet50-224": RESNET50_224, "resnet18-32": RESNET18_32}
 
 
 def jax_timings(x, w, cotangent, stride: int, padding: int, impl: str, reps: int, dtype: str = "float32"):
@@ -74,6 +91,7 @@ def torch_timings(x, w, cotangent, stride: int, padding: int, reps: int, dtype: 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--net", choices=tuple(NETS), default="resnet50-224", help="whose convolutions")
     parser.add_argument("--batch", type=int, default=32, help="images (32: the paper's B = 8 originals x 4 views)")
     parser.add_argument("--reps", type=int, default=5)
     parser.add_argument("--precision", choices=("f32", "bf16"), default="f32", help="operands of both frameworks")
@@ -94,10 +112,11 @@ def main(argv=None) -> int:
         else f"no oneDNN ({status['reason']})"
     )
     threads = torch.get_num_threads()
-    print(f"XLA_FLAGS: {flags}; {dnnl}; batch {args.batch}, {dtype}; torch channels_last, {threads} threads")
+    setting = f"{args.net}, batch {args.batch}, {dtype}; torch channels_last, {threads} threads"
+    print(f"XLA_FLAGS: {flags}; {dnnl}; {setting}")
     print(f"{'layer':>26} | {'path':>8} {'fwd ms':>7} {'bwd ms':>7} | {'torch fwd':>9} {'bwd':>5} | time / torch")
     rng = np.random.default_rng(0)
-    for side, cin, cout, k, stride in LAYERS:
+    for side, cin, cout, k, stride in NETS[args.net]:
         padding = k // 2
         x = rng.standard_normal((args.batch, side, side, cin)).astype(np.float32)
         w = (rng.standard_normal((k, k, cin, cout)) / np.sqrt(k * k * cin)).astype(np.float32)
