@@ -9,6 +9,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from pcjax import onednn
 from pcjax.conv_geometry import conv_output_hw, pad_hw, strided_pixels
@@ -26,34 +27,38 @@ def conv2d_init(key, in_channels: int, out_channels: int, kernel_size: int):
 
 CONV_IMPLS = ("xla", "onednn", "dot", "patches")
 # XLA's CPU convolution is pathologically slow when the output map is tiny (2x2 maps of a ResNet's last stages at
-# 32-64 px inputs); there an explicit patches + matmul is faster (benchmarks/README.md, "Where the time goes").
+# 32-64 px inputs), and oneDNN's slower there than one matrix product of the patches too (benchmarks/README.md,
+# "Where the time goes" and "The demo's convolutions").
 _PATCHES_MAX_OUTPUT_PIXELS = 4
 
 
 def conv_impl(kernel_hw, out_hw, backend: str | None = None, dtype=jnp.float32) -> str:
     """The algorithm conv2d uses for a kernel (kH, kW), an output map (H', W') and an activation dtype on `backend`
-    (default: JAX's default backend), chosen by what the backend is and what is installed, never by a timing:
+    (default: JAX's default backend), chosen by what the backend is, what is installed and the geometry, never by a
+    timing:
 
     - "xla": lax.conv_general_dilated, the plain path (every non-CPU backend: cuDNN and friends);
-    - "onednn": every float32 convolution on the CPU when pcjax.onednn's extension builds (oneDNN installed; the
-      PCJAX_ONEDNN setting), and every bfloat16 one where the CPU also has AMX-BF16 or AVX512-BF16
+    - "patches": kernels larger than 1x1 on the CPU when the output map has at most _PATCHES_MAX_OUTPUT_PIXELS
+      pixels (a ResNet's last stages at 32-64 px inputs), with oneDNN or without: one matrix product of the taps that
+      read the input (`_conv_patches`), where XLA's kernels are pathologically slow and oneDNN's 2-9x slower than it
+      (the demo's ResNet-18 at 32 px: benchmarks/README.md, "The demo's convolutions");
+    - "onednn": every other float32 convolution on the CPU when pcjax.onednn's extension builds (oneDNN installed;
+      the PCJAX_ONEDNN setting), and every bfloat16 one where the CPU also has AMX-BF16 or AVX512-BF16
       (`onednn.runs`): oneDNN's kernels, forward and both gradients (benchmarks/README.md compares them with XLA's
       per ResNet convolution);
     - without oneDNN, "dot": 1x1 kernels on the CPU, a strided slice then one matrix product
       (N·H'·W', C_in) @ (C_in, C_out): XLA's CPU dot kernels beat its convolution kernels on these (about half of
-      ResNet-50's FLOPs);
-    - and "patches": larger kernels on the CPU when the output map has at most _PATCHES_MAX_OUTPUT_PIXELS pixels.
+      ResNet-50's FLOPs).
     """
     backend = backend or jax.default_backend()
     if backend != "cpu":
         return "xla"
+    one_by_one = tuple(kernel_hw) == (1, 1)
+    if not one_by_one and math.prod(out_hw) <= _PATCHES_MAX_OUTPUT_PIXELS:
+        return "patches"
     if onednn.runs(dtype):
         return "onednn"
-    if tuple(kernel_hw) == (1, 1):
-        return "dot"
-    if math.prod(out_hw) <= _PATCHES_MAX_OUTPUT_PIXELS:
-        return "patches"
-    return "xla"
+    return "dot" if one_by_one else "xla"
 
 
 @jax.custom_vjp
@@ -92,17 +97,31 @@ def _conv_dot(x, weight, stride: int, padding: int):
     return _contract_channels(strided_pixels(x, stride, padding), weight[0, 0])
 
 
+def taps_reading_input(size: int, kernel: int, stride: int, padding: int) -> list[int]:
+    """The kernel offsets along one axis (input `size`, zero `padding` on each side) at which some output window
+    reads an input row rather than padding only. The others multiply zeros at every output: a 3x3 kernel over a 1x1
+    map with padding 1 reads the input through its centre tap alone."""
+    out = conv_output_hw((size, 1), (kernel, 1), stride=stride, padding=padding)[0]
+    return [i for i in range(kernel) if any(padding <= i + stride * t < padding + size for t in range(out))]
+
+
 def _conv_patches(x, weight, stride: int, padding: int):
-    """Convolution as the kH·kW shifted, strided slices of the padded input side by side (channels minor, the order
-    of an HWIO kernel reshaped to (kH·kW·C_in, C_out)) times that matrix. Slices, not conv_general_dilated_patches,
-    which XLA computes as a convolution itself."""
+    """Convolution as the shifted, strided slices of the padded input side by side (channels minor, the order of an
+    HWIO kernel reshaped to (taps·C_in, C_out)) times that matrix, over the taps that read the input
+    (`taps_reading_input`): the others add exact zeros. Slices, not conv_general_dilated_patches, which XLA computes
+    as a convolution itself."""
     kh, kw, cin, cout = weight.shape
-    ho, wo = conv_output_hw(x.shape[1:3], (kh, kw), stride=stride, padding=padding)
+    n, h, w, _ = x.shape
+    ho, wo = conv_output_hw((h, w), (kh, kw), stride=stride, padding=padding)
+    rows, cols = taps_reading_input(h, kh, stride, padding), taps_reading_input(w, kw, stride, padding)
+    if not rows or not cols:  # every window lies in the padding
+        return jnp.zeros((n, ho, wo, cout), x.dtype)
     x = pad_hw(x, padding)
     span_h, span_w = stride * (ho - 1) + 1, stride * (wo - 1) + 1
-    columns = [x[:, i : i + span_h : stride, j : j + span_w : stride, :] for i in range(kh) for j in range(kw)]
+    columns = [x[:, i : i + span_h : stride, j : j + span_w : stride, :] for i in rows for j in cols]
     patches = columns[0] if len(columns) == 1 else jnp.concatenate(columns, axis=-1)
-    return _contract_channels(patches, weight.reshape(kh * kw * cin, cout))
+    read = weight[np.asarray(rows)][:, np.asarray(cols)]
+    return _contract_channels(patches, read.reshape(len(rows) * len(cols) * cin, cout))
 
 
 def conv2d(x, weight, *, stride: int = 1, padding: int = 0, impl: str | None = None):

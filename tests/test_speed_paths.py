@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from pcjax import model, nn, onednn, platform, resnet
@@ -89,6 +89,27 @@ def test_patches_path_equals_the_plain_convolution(case):
     _check_impl("patches", case)
 
 
+@pytest.mark.parametrize(
+    ("hw", "k", "stride", "padding"),
+    [((1, 1), 3, 1, 1), ((2, 2), 3, 2, 1), ((1, 5), 3, 2, 1), ((2, 3), 5, 2, 2), ((1, 1), 1, 3, 2)],
+)
+def test_patches_path_over_maps_mostly_padding(hw, k, stride, padding):
+    """The tiny maps where the patches path leaves out taps that read only padding (a 3x3 kernel on a 1x1 map: its
+    centre alone; stride 3 over one pixel padded by 2: no tap at all, an output of zeros), against the plain path."""
+    _check_impl("patches", (2, *hw, 5, 4, k, stride, padding, sum(hw) + k))
+
+
+@given(size=st.integers(1, 9), kernel=st.integers(1, 7), stride=st.integers(1, 3), padding=st.integers(0, 4))
+def test_taps_reading_input_are_those_some_window_reads_the_input_through(size, kernel, stride, padding):
+    """Against a probe: the input marked 1 inside its zero padding, each output window's slice of it taken
+    explicitly; a tap is kept iff it meets a 1 in some window."""
+    assume(size + 2 * padding >= kernel)
+    marked = np.pad(np.ones(size), padding)
+    windows = [marked[start : start + kernel] for start in range(0, len(marked) - kernel + 1, stride)]
+    read = [tap for tap in range(kernel) if any(window[tap] for window in windows)]
+    assert nn.taps_reading_input(size, kernel, stride, padding) == read
+
+
 @needs_onednn
 @settings(max_examples=examples(40), deadline=None)
 @given(conv_cases(kernels=(1, 2, 3, 5, 7)))
@@ -136,9 +157,10 @@ def test_fast_paths_keep_the_activation_dtype(dtype):
 
 def test_conv_impl_is_chosen_by_the_backend(monkeypatch):
     monkeypatch.setattr(onednn, "enabled", lambda: True)
-    for k, hw in (((1, 1), (56, 56)), ((3, 3), (56, 56)), ((3, 3), (2, 2)), ((7, 7), (112, 112))):
+    for k, hw in (((1, 1), (56, 56)), ((3, 3), (56, 56)), ((1, 1), (2, 2)), ((3, 3), (3, 2)), ((7, 7), (112, 112))):
         assert nn.conv_impl(k, hw, "cpu") == "onednn"
         assert nn.conv_impl(k, hw, "cpu", jnp.float16) != "onednn"
+    assert {nn.conv_impl((3, 3), hw, "cpu") for hw in ((2, 2), (1, 4), (1, 1))} == {"patches"}
     monkeypatch.setattr(onednn, "bf16_isa", lambda: None)  # bfloat16 on oneDNN: tests/test_onednn.py
     assert nn.conv_impl((1, 1), (56, 56), "cpu", jnp.bfloat16) == "dot"
     for backend in ("gpu", "cuda", "rocm", "tpu"):
@@ -222,13 +244,14 @@ def test_resnet_with_the_fast_paths_is_as_accurate_as_the_plain_resnet(arch, siz
     two float32 computations, torch's included, may take different branches there, which moves whole channels'
     gradients by up to ~0.5 % for reasons that have nothing to do with the convolutions under test.
 
-    paths: "xla-kernels" (oneDNN off: the dot and patches paths) or "onednn" (every convolution through oneDNN)."""
+    paths: "xla-kernels" (oneDNN off: the dot and patches paths) or "onednn" (every convolution through oneDNN but
+    those with at most 4 output pixels, which take the patches path: the last stage at 40 px)."""
     monkeypatch.setattr(onednn, "enabled", lambda: paths == "onednn")
     monkeypatch.setattr(nn, "relu", jax.nn.softplus)
     monkeypatch.setattr(nn, "max_pool_3x3_s2", _smooth_avg_pool)
     run_fn = _resnet_runner(arch, size)
-    want_impls = {"onednn"} if paths == "onednn" else {"dot", "patches"}
-    assert {nn.conv_impl((1, 1), (8, 8)), nn.conv_impl((3, 3), (1, 1))} == want_impls, "a CPU test"
+    want_impls = {"onednn", "patches"} if paths == "onednn" else {"dot", "xla", "patches"}
+    assert {nn.conv_impl((1, 1), (8, 8)), nn.conv_impl((3, 3), (8, 8)), nn.conv_impl((3, 3), (1, 1))} == want_impls
     fast = run_fn(jnp.float32)
     monkeypatch.setattr(nn, "conv_impl", lambda *args, **kwargs: "xla")
     plain = run_fn(jnp.float32)
