@@ -21,8 +21,12 @@ from pcjax import train_step as ts
 # 1 % of the parameters more than 10 % of an update apart; a wrong program (a loss term missing, another learning
 # rate) moves most parameters by whole updates. The Adam moments are the gradients, which the gradient norm and
 # the parameters check.
+# At 64 px, not 32: at 32 px ResNet-18's last stage has 1x1 maps, and batch norm over a handful of them (B=2: 4 pose
+# views, 2 positives; B=4 alike) is ill-conditioned in float32: the float32 gradient itself is 2-3 % off the float64
+# one (every parameter alike, on every convolution path), so two programs agree only where they run the very same
+# kernels. At 64 px (2x2 maps) it is 6e-5 off.
 MOMENT_ATOL_SCALE, METRIC_RTOL, LR = 1e-4, 1e-5, 1e-3
-SIZE, B = 32, 2
+SIZE, B = 64, 2
 ONE = jax.local_devices()[:1]  # the tests' process has two host devices; the exported step is for one
 
 
