@@ -285,7 +285,8 @@ def onednn_line(status: dict) -> str:
         bf16 = (
             f"bfloat16 too ({status['bf16_isa']})" if status.get("bf16_isa") else "bfloat16 on XLA (no native bf16 ISA)"
         )
-        return f"float32 convolutions through oneDNN {status['version']}, {bf16}"
+        xla_3x3 = "" if status.get("avx512", True) else " (3x3 ones on XLA: no AVX-512)"
+        return f"float32 convolutions through oneDNN {status['version']}{xla_3x3}, {bf16}"
     return f"oneDNN not used ({status['reason']})"
 
 

@@ -45,7 +45,8 @@ def conv_impl(kernel_hw, out_hw, backend: str | None = None, dtype=jnp.float32) 
     - "onednn": every other float32 convolution on the CPU when pcjax.onednn's extension builds (oneDNN installed;
       the PCJAX_ONEDNN setting), and every bfloat16 one where the CPU also has AMX-BF16 or AVX512-BF16
       (`onednn.runs`): oneDNN's kernels, forward and both gradients (benchmarks/README.md compares them with XLA's
-      per ResNet convolution);
+      per ResNet convolution); except 3x3 kernels where the CPU has no AVX-512 (`onednn.avx512`), which take "xla":
+      there oneDNN's AVX2 kernels lose to XLA's on them (benchmarks/README.md, "A third CPU");
     - without oneDNN, "dot": 1x1 kernels on the CPU, a strided slice then one matrix product
       (N·H'·W', C_in) @ (C_in, C_out): XLA's CPU dot kernels beat its convolution kernels on these (about half of
       ResNet-50's FLOPs).
@@ -57,7 +58,7 @@ def conv_impl(kernel_hw, out_hw, backend: str | None = None, dtype=jnp.float32) 
     if not one_by_one and math.prod(out_hw) <= _PATCHES_MAX_OUTPUT_PIXELS:
         return "patches"
     if onednn.runs(dtype):
-        return "onednn"
+        return "xla" if tuple(kernel_hw) == (3, 3) and not onednn.avx512() else "onednn"
     return "dot" if one_by_one else "xla"
 
 

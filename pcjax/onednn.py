@@ -146,21 +146,35 @@ def bf16_isa() -> str | None:
     return next((isa for isa in BF16_ISAS if isa in flags), None)
 
 
+def _has_avx512_core(flags) -> bool:
+    return all(flag in flags for flag in AVX512_CORE)
+
+
+@functools.cache
+def avx512() -> bool:
+    """Whether the CPU has oneDNN's avx512_core (AVX512_CORE). Without it (AVX2 only) oneDNN's float32 3x3
+    convolutions are slower than XLA's own at ResNet-50's sizes, and nn.conv_impl sends those to XLA
+    (benchmarks/README.md, "A third CPU")."""
+    return _has_avx512_core(set(platform.cpu_info()["flags"]))
+
+
 @functools.cache
 def bf16_kernels() -> bool:
     """Whether oneDNN has bfloat16 convolutions for this CPU at all: natively (bf16_isa) or emulated on AVX-512
-    (AVX512_CORE). An AVX2-only CPU has none: oneDNN cannot make the primitive, and the handlers refuse bfloat16."""
+    (avx512). An AVX2-only CPU has none: oneDNN cannot make the primitive, and the handlers refuse bfloat16."""
     flags = set(platform.cpu_info()["flags"])
-    return any(isa in flags for isa in BF16_ISAS) or all(flag in flags for flag in AVX512_CORE)
+    return any(isa in flags for isa in BF16_ISAS) or _has_avx512_core(flags)
 
 
 @functools.cache
 def status() -> dict:
     """{"mode", "enabled", "version" ("2.6.3"), "library" (path), "reason" (why not enabled, else None),
-    "bf16_isa" (see bf16_isa), "dtypes" (the activation dtypes nn.conv2d sends here, by name)}. Building happens
-    here, on the first call, unless the mode is off."""
+    "bf16_isa" (see bf16_isa), "dtypes" (the activation dtypes nn.conv2d sends here, by name), "avx512" (see
+    avx512; False: nn.conv2d sends 3x3 kernels to XLA's kernels instead)}. Building happens here, on the first call,
+    unless the mode is off."""
     chosen, isa = mode(), bf16_isa()
     off = {"mode": chosen, "enabled": False, "version": None, "library": None, "bf16_isa": isa, "dtypes": ()}
+    off["avx512"] = avx512()
     if chosen == "off":
         return {**off, "reason": f"{ENV_MODE}=off"}
     try:

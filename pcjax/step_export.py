@@ -8,7 +8,8 @@ compilation cache), and later starts deserialise it instead (about 0.3 s), then 
 from the second start on).
 
 The file's name is a digest of everything that shapes the program: pcjax's source (every .py and .cc file of the
-package), the jax and jaxlib versions, XLA_FLAGS, which dtypes run on oneDNN, the step's static options, and the
+package), the jax and jaxlib versions, XLA_FLAGS, which dtypes run on oneDNN and whether the CPU has AVX-512 (both
+pick convolution paths: nn.conv_impl), the step's static options, and the
 shapes, dtypes and tree structure of its inputs. The step is the pmapped one's function (train_step.train_step with
 axis AXIS) vmapped over a device axis of 1, so its collectives are those of one pmap device; several local devices
 keep the pmapped step (jax.export does not take pmap). Needs the `flatbuffers` package (a pcjax dependency).
@@ -67,6 +68,7 @@ def step_key(static: tuple, leaves, treedef) -> str:
         "jaxlib": importlib.metadata.version("jaxlib"),
         "xla_flags": os.environ.get("XLA_FLAGS"),
         "onednn": list(onednn.status()["dtypes"]) if jax.default_backend() == "cpu" else [],
+        "avx512": onednn.avx512() if jax.default_backend() == "cpu" else None,
         "backend": jax.default_backend(),
         "static": repr(static),
         "tree": str(treedef),

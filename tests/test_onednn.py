@@ -53,7 +53,7 @@ def _in_fresh_interpreter(code: str, tmp_path, **env):
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, env=environ)
 
 
-CHOICE = "from pcjax import nn, onednn; print(nn.conv_impl((3, 3), (56, 56), 'cpu'), onednn.status()['reason'])"
+CHOICE = "from pcjax import nn, onednn; print(nn.conv_impl((7, 7), (112, 112), 'cpu'), onednn.status()['reason'])"
 
 
 def test_without_a_compiler_auto_falls_back_and_on_refuses(tmp_path):
@@ -168,6 +168,7 @@ def test_bfloat16_goes_to_onednn_only_with_a_native_bfloat16_instruction_set(mon
         assert onednn.bf16_isa.__wrapped__() == isa
     monkeypatch.setattr(onednn.platform, "cpu_info", lambda: {"flags": ["avx2", "avx512f"]})
     assert onednn.bf16_isa.__wrapped__() is None
+    monkeypatch.setattr(onednn, "avx512", lambda: True)  # every bfloat16 CPU has it; nn.conv_impl reads it too
     for isa, impl in (("avx512_bf16", "onednn"), (None, "xla")):
         monkeypatch.setattr(onednn, "bf16_isa", lambda isa=isa: isa)
         assert onednn.runs(jnp.float32) and onednn.runs(jnp.bfloat16) == (isa is not None)

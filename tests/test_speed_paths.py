@@ -33,7 +33,7 @@ ROUNDING_TOL = 1e-5  # of the sum of absolute products behind an element (one la
 # their error against float64 measured median 1.6e-6, 90th percentile 1.1e-5, worst 2.0e-5 of each output's largest
 # magnitude, against 1.0e-6 / 7.9e-6 / 1.1e-5 for XLA's own kernels: rounding, up to about twice XLA's. A wrong
 # padding, stride or layout gives errors of order 1 (the per-layer tests above).
-ACCURACY_FACTOR = {"xla-kernels": 2.0, "onednn": 3.0}
+ACCURACY_FACTOR = {"xla-kernels": 2.0, "onednn": 3.0, "onednn-avx2": 3.0}
 
 
 def conv_and_grads(impl, x, w, stride, padding, cotangent):
@@ -157,10 +157,16 @@ def test_fast_paths_keep_the_activation_dtype(dtype):
 
 def test_conv_impl_is_chosen_by_the_backend(monkeypatch):
     monkeypatch.setattr(onednn, "enabled", lambda: True)
+    monkeypatch.setattr(onednn, "avx512", lambda: True)
     for k, hw in (((1, 1), (56, 56)), ((3, 3), (56, 56)), ((1, 1), (2, 2)), ((3, 3), (3, 2)), ((7, 7), (112, 112))):
         assert nn.conv_impl(k, hw, "cpu") == "onednn"
         assert nn.conv_impl(k, hw, "cpu", jnp.float16) != "onednn"
     assert {nn.conv_impl((3, 3), hw, "cpu") for hw in ((2, 2), (1, 4), (1, 1))} == {"patches"}
+    monkeypatch.setattr(onednn, "avx512", lambda: False)  # AVX2 only: 3x3 kernels to XLA, the rest as before
+    assert nn.conv_impl((3, 3), (56, 56), "cpu") == "xla"
+    assert nn.conv_impl((3, 3), (2, 2), "cpu") == "patches"
+    assert {nn.conv_impl(k, (56, 56), "cpu") for k in ((1, 1), (7, 7), (5, 5))} == {"onednn"}
+    monkeypatch.setattr(onednn, "avx512", lambda: True)
     monkeypatch.setattr(onednn, "bf16_isa", lambda: None)  # bfloat16 on oneDNN: tests/test_onednn.py
     assert nn.conv_impl((1, 1), (56, 56), "cpu", jnp.bfloat16) == "dot"
     for backend in ("gpu", "cuda", "rocm", "tpu"):
@@ -233,7 +239,10 @@ def _smooth_avg_pool(x):
     return window / 9.0
 
 
-@pytest.mark.parametrize("paths", ["xla-kernels", pytest.param("onednn", marks=needs_onednn)])
+ONEDNN_PATHS = [pytest.param(paths, marks=needs_onednn) for paths in ("onednn", "onednn-avx2")]
+
+
+@pytest.mark.parametrize("paths", ["xla-kernels", *ONEDNN_PATHS])
 @pytest.mark.parametrize(("arch", "size"), [("resnet18", 40), pytest.param("resnet50", 64, marks=pytest.mark.slow)])
 def test_resnet_with_the_fast_paths_is_as_accurate_as_the_plain_resnet(arch, size, paths, monkeypatch):
     """Train-mode forward (features, batch-norm statistics) and the gradient of every parameter in float32, with the
@@ -244,14 +253,17 @@ def test_resnet_with_the_fast_paths_is_as_accurate_as_the_plain_resnet(arch, siz
     two float32 computations, torch's included, may take different branches there, which moves whole channels'
     gradients by up to ~0.5 % for reasons that have nothing to do with the convolutions under test.
 
-    paths: "xla-kernels" (oneDNN off: the dot and patches paths) or "onednn" (every convolution through oneDNN but
-    those with at most 4 output pixels, which take the patches path: the last stage at 40 px)."""
-    monkeypatch.setattr(onednn, "enabled", lambda: paths == "onednn")
+    paths: "xla-kernels" (oneDNN off: the dot and patches paths), "onednn" (every convolution through oneDNN but
+    those with at most 4 output pixels, which take the patches path: the last stage at 40 px) or "onednn-avx2" (the
+    routing of a CPU without AVX-512: 3x3 kernels to XLA, the others to oneDNN)."""
+    monkeypatch.setattr(onednn, "enabled", lambda: paths != "xla-kernels")
+    monkeypatch.setattr(onednn, "avx512", lambda: paths == "onednn")
     monkeypatch.setattr(nn, "relu", jax.nn.softplus)
     monkeypatch.setattr(nn, "max_pool_3x3_s2", _smooth_avg_pool)
     run_fn = _resnet_runner(arch, size)
-    want_impls = {"onednn", "patches"} if paths == "onednn" else {"dot", "xla", "patches"}
-    assert {nn.conv_impl((1, 1), (8, 8)), nn.conv_impl((3, 3), (8, 8)), nn.conv_impl((3, 3), (1, 1))} == want_impls
+    want_impls = {"xla-kernels": {"dot", "xla"}, "onednn": {"onednn"}, "onednn-avx2": {"onednn", "xla"}}[paths]
+    assert {nn.conv_impl((1, 1), (8, 8)), nn.conv_impl((3, 3), (8, 8))} == want_impls
+    assert nn.conv_impl((3, 3), (1, 1)) == "patches"
     fast = run_fn(jnp.float32)
     monkeypatch.setattr(nn, "conv_impl", lambda *args, **kwargs: "xla")
     plain = run_fn(jnp.float32)

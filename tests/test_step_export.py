@@ -105,6 +105,10 @@ def test_what_shapes_the_step_names_its_file_and_a_damaged_file_is_exported_agai
     assert step_export.step_key(static, bigger, treedef) != key
     other_tree = jax.tree.structure((*ts.replicate(inputs(arch="resnet34")[0], ONE), batch))
     assert step_export.step_key(static, leaves, other_tree) != key
+    with pytest.MonkeyPatch.context() as patch:  # another CPU: other convolution paths (nn.conv_impl)
+        other_cpu = not step_export.onednn.avx512()
+        patch.setattr(step_export.onednn, "avx512", lambda: other_cpu)
+        assert step_export.step_key(static, leaves, treedef) != key
 
     first = exported(tmp_path)
     steps(first, carry, batch)
