@@ -31,12 +31,13 @@ FORMAT = "pcjax-exported-step-v1"
 _ONEDNN_TARGETS = [f"pcjax_onednn_conv_{kind}" for kind in ("forward", "backward_data", "backward_weights")]
 
 
-def cache_folder(environ=None) -> str | None:
-    """Where exported steps live, or None when the compilation cache is turned off (PCJAX_COMPILATION_CACHE=0)."""
+def cache_folder(environ=None, name: str = "steps") -> str | None:
+    """Where exported steps ("steps") or other results kept between starts (training.random_model: "init") live, or
+    None when the compilation cache is turned off (PCJAX_COMPILATION_CACHE=0)."""
     environ = os.environ if environ is None else environ
     if platform.compilation_cache_off(environ):
         return None
-    return os.path.join(os.path.dirname(platform.default_cache_dir(environ)), "steps")
+    return os.path.join(os.path.dirname(platform.default_cache_dir(environ)), name)
 
 
 @functools.cache

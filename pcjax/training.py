@@ -15,6 +15,8 @@ import contextlib
 import dataclasses
 import functools
 import hashlib
+import importlib.metadata
+import json
 import math
 import os
 import shutil
@@ -179,6 +181,33 @@ def ensure_rendered(entry, table_path: str, root: str, images: int, log: RunLog)
     log.info(f"  done in {time.perf_counter() - start:.0f} s")
 
 
+def random_model(arch: str, key, folder: str | None):
+    """model.init(key, arch) as one compiled program (not a few hundred eagerly dispatched ops: seconds on CPU), kept
+    in `folder` as a weights file named by a digest of the arch, the key, pcjax's source, the jax and jaxlib versions
+    and the backend. A later start reads that file (ResNet-18: 0.05 s) instead of loading the compiled init from the
+    compilation cache (0.5 s on the 2-core AVX2 EPYC: benchmarks/README.md); the values are the same bits. An
+    unreadable file is computed and written again; folder None: computed every time, nothing kept."""
+    if folder is None:
+        return jax.jit(model.init, static_argnums=1)(key, arch)
+    parts = {
+        "source": step_export.source_digest(),
+        "jax": jax.__version__,
+        "jaxlib": importlib.metadata.version("jaxlib"),
+        "backend": jax.default_backend(),
+        "arch": arch,
+        "key": [str(jax.random.key_impl(key)), np.asarray(jax.random.key_data(key)).tolist()],
+    }
+    digest = hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:32]
+    path = os.path.join(folder, f"init-{arch}-{digest}.safetensors")
+    with contextlib.suppress(OSError, ValueError):
+        return model.load(path)
+    params, state = jax.jit(model.init, static_argnums=1)(key, arch)
+    with contextlib.suppress(OSError):  # a read-only cache folder costs later starts the compiled init, nothing else
+        os.makedirs(folder, exist_ok=True)
+        model.save(path, params, state)
+    return params, state
+
+
 def initial_model(config: TrainConfig, key, log: RunLog):
     """Random (params, state) for config.arch, with the parts of the config.init weights file put in (checked)."""
     loaded_params, loaded_state = load_init(config.init) if config.init else ({}, {})
@@ -186,8 +215,7 @@ def initial_model(config: TrainConfig, key, log: RunLog):
         arch = model.encoder_arch(loaded_params["encoder"])
         if arch != config.arch:
             raise ValueError(f"--init {config.init} holds a {arch} encoder but --arch is {config.arch}")
-    # one compiled init instead of a few hundred eagerly dispatched ops (seconds on CPU)
-    params, state = jax.jit(model.init, static_argnums=1)(key, config.arch)
+    params, state = random_model(config.arch, key, step_export.cache_folder(name="init"))
     if not config.init:
         return params, state
     for name in loaded_params:
