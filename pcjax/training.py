@@ -181,12 +181,16 @@ def ensure_rendered(entry, table_path: str, root: str, images: int, log: RunLog)
     log.info(f"  done in {time.perf_counter() - start:.0f} s")
 
 
+INIT_FILES_KEPT = 8  # random_model's files (ResNet-18: 45 MB, ResNet-50: 94 MB); the least recently used go first
+
+
 def random_model(arch: str, key, folder: str | None):
     """model.init(key, arch) as one compiled program (not a few hundred eagerly dispatched ops: seconds on CPU), kept
     in `folder` as a weights file named by a digest of the arch, the key, pcjax's source, the jax and jaxlib versions
     and the backend. A later start reads that file (ResNet-18: 0.05 s) instead of loading the compiled init from the
     compilation cache (0.5 s on the 2-core AVX2 EPYC: benchmarks/README.md); the values are the same bits. An
-    unreadable file is computed and written again; folder None: computed every time, nothing kept."""
+    unreadable file is computed and written again; folder None: computed every time, nothing kept. The folder keeps
+    the INIT_FILES_KEPT most recently used files."""
     if folder is None:
         return jax.jit(model.init, static_argnums=1)(key, arch)
     parts = {
@@ -200,12 +204,24 @@ def random_model(arch: str, key, folder: str | None):
     digest = hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:32]
     path = os.path.join(folder, f"init-{arch}-{digest}.safetensors")
     with contextlib.suppress(OSError, ValueError):
-        return model.load(path)
+        params, state = model.load(path)
+        os.utime(path)  # used now: the last to be pruned
+        return params, state
     params, state = jax.jit(model.init, static_argnums=1)(key, arch)
     with contextlib.suppress(OSError):  # a read-only cache folder costs later starts the compiled init, nothing else
         os.makedirs(folder, exist_ok=True)
         model.save(path, params, state)
+        _prune_initial_models(folder, INIT_FILES_KEPT)
     return params, state
+
+
+def _prune_initial_models(folder: str, keep: int) -> None:
+    """Remove all but the `keep` most recently used initial-model files of `folder` (random_model)."""
+    names = [name for name in os.listdir(folder) if name.startswith("init-") and name.endswith(".safetensors")]
+    paths = sorted((os.path.join(folder, name) for name in names), key=os.path.getmtime, reverse=True)
+    for stale in paths[keep:]:
+        with contextlib.suppress(OSError):
+            os.remove(stale)
 
 
 def initial_model(config: TrainConfig, key, log: RunLog):

@@ -46,6 +46,24 @@ def test_another_key_or_arch_is_another_file(tmp_path):
     assert not np.array_equal(*weights)
 
 
+def test_the_folder_keeps_the_most_recently_used_files(tmp_path, monkeypatch):
+    monkeypatch.setattr(training, "INIT_FILES_KEPT", 2)
+    folder = str(tmp_path)
+
+    def files():
+        return set(os.listdir(folder))
+
+    training.random_model(ARCH, jax.random.key(7), folder)
+    (seven,) = files()
+    os.utime(tmp_path / seven, (1e9, 1e9))  # long unused
+    training.random_model(ARCH, jax.random.key(8), folder)
+    (eight,) = files() - {seven}
+    os.utime(tmp_path / eight, (1e9 - 1, 1e9 - 1))  # unused for longer still ...
+    training.random_model(ARCH, jax.random.key(8), folder)  # ... but read now
+    training.random_model(ARCH, jax.random.key(9), folder)
+    assert len(files()) == 2 and seven not in files() and eight in files()
+
+
 @pytest.mark.parametrize("damage", ["truncated", "garbage"])
 def test_a_damaged_file_is_computed_and_written_again(tmp_path, damage):
     key = jax.random.key(5)
