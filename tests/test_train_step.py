@@ -241,6 +241,14 @@ def _reversed_batch(batch):
     return {k: v[::-1] if k == "positive" else v[:, ::-1] for k, v in batch.items()}
 
 
+# At 32 px (SIZE) ResNet-18's layer4 maps are 1x1, and batch norm over a few of them makes the float32 gradient itself
+# 2-3 % off the float64 one (measured at B = 2 and 4: tests/test_step_export.py): whether two float32 programs then
+# agree to 1e-5 depends on which kernels compute those layers (head.fc_reg_ele.bias went to 1.1x its bound when the
+# small maps' convolutions changed paths, ac47fa0 and 0a87c83). At 64 px (2x2 maps) every tensor is within 0.45 of
+# its bound.
+TWO_DEVICE_SIZE = 64
+
+
 @pytest.mark.slow
 def test_two_devices_take_the_one_device_step():
     """pmap over 2 devices (global batch norm, gathered PoseNCE keys, pmean'd gradients) = 1 device, whole batch.
@@ -257,7 +265,7 @@ def test_two_devices_take_the_one_device_step():
     _, _, params, state = torch_models(seed=5)
     optimizer, config = optax.sgd(1.0), ts.StepConfig()
     opt_state = optimizer.init(params)
-    batch = random_batch(rng)
+    batch = random_batch(rng, size=TWO_DEVICE_SIZE)
     one = jax.jit(lambda p, s, o, b: ts.train_step(p, s, o, b, optimizer=optimizer, config=config))
     want_params, want_state, _, want_metrics = jax.tree.map(np.asarray, one(params, state, opt_state, batch))
     reordered_params = jax.tree.map(np.asarray, one(params, state, opt_state, _reversed_batch(batch))[0])
