@@ -404,12 +404,17 @@ def test_boxes_go_to_their_nearest_frame():
     assert matcher.unmatched == 1
 
 
+# The resident memory of one annotating process moves in steps of 16-68 MiB, down as often as up and whatever the
+# recording's length: anonymous mappings the runtime maps and unmaps (/proc/self/smaps between samples; the 150-frame
+# run steps too), and the same run starts at 345-610 MiB in different processes. So neither one sample against
+# another nor one process's peak against another's measures growth. What does: the lower of the last two samples
+# against the higher of the first two (after 300 and 1200 frames), below 32 MiB (the largest seen without a leak:
+# 16 MiB). Keeping every decoded 320x240 frame would add 207 MB between them.
 @pytest.mark.slow
 def test_memory_stays_flat_as_the_recording_grows(tmp_path):
     from benchmarks.bench_mcap import measure
 
-    short, long = (measure(frames, tmp_path, width=160, height=120) for frames in (150, 1200))
-    assert short["frames"] == 150 and long["frames"] == 1200
+    long = measure(1200, tmp_path, width=320, height=240)
+    assert long["frames"] == 1200
     rss = [mib for _, mib in long["samples"]]
-    assert max(rss) - rss[0] < 16, long["samples"]  # 1050 more frames (60 MB of them decoded) within 16 MiB
-    assert long["peak_mib"] - short["peak_mib"] < 32, (short, long)
+    assert min(rss[-2:]) - max(rss[:2]) < 32, long["samples"]
