@@ -60,22 +60,33 @@ def source_digest() -> str:
     return digest.hexdigest()
 
 
-def step_key(static: tuple, leaves, treedef) -> str:
-    """The digest naming the exported program of a step with these static options and inputs."""
-    parts = {
-        "format": FORMAT,
+def cache_key(parts: dict) -> str:
+    """The 32-hex digest naming something kept between starts (an exported step, training.random_model's initial
+    weights): `parts` (JSON values) and what shapes all of them, pcjax's source, the jax and jaxlib versions and the
+    backend."""
+    common = {
         "source": source_digest(),
         "jax": jax.__version__,
         "jaxlib": importlib.metadata.version("jaxlib"),
-        "xla_flags": os.environ.get("XLA_FLAGS"),
-        "onednn": list(onednn.status()["dtypes"]) if jax.default_backend() == "cpu" else [],
-        "avx512": onednn.avx512() if jax.default_backend() == "cpu" else None,
         "backend": jax.default_backend(),
-        "static": repr(static),
-        "tree": str(treedef),
-        "inputs": [(tuple(x.shape), str(x.dtype)) for x in leaves],
     }
-    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:32]
+    return hashlib.sha256(json.dumps({**common, **parts}, sort_keys=True).encode()).hexdigest()[:32]
+
+
+def step_key(static: tuple, leaves, treedef) -> str:
+    """The digest naming the exported program of a step with these static options and inputs."""
+    cpu = jax.default_backend() == "cpu"
+    return cache_key(
+        {
+            "format": FORMAT,
+            "xla_flags": os.environ.get("XLA_FLAGS"),
+            "onednn": list(onednn.status()["dtypes"]) if cpu else [],
+            "avx512": onednn.avx512() if cpu else None,
+            "static": repr(static),
+            "tree": str(treedef),
+            "inputs": [(tuple(x.shape), str(x.dtype)) for x in leaves],
+        }
+    )
 
 
 class ExportedStep:

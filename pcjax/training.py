@@ -15,8 +15,6 @@ import contextlib
 import dataclasses
 import functools
 import hashlib
-import importlib.metadata
-import json
 import math
 import os
 import shutil
@@ -193,15 +191,8 @@ def random_model(arch: str, key, folder: str | None):
     the INIT_FILES_KEPT most recently used files."""
     if folder is None:
         return jax.jit(model.init, static_argnums=1)(key, arch)
-    parts = {
-        "source": step_export.source_digest(),
-        "jax": jax.__version__,
-        "jaxlib": importlib.metadata.version("jaxlib"),
-        "backend": jax.default_backend(),
-        "arch": arch,
-        "key": [str(jax.random.key_impl(key)), np.asarray(jax.random.key_data(key)).tolist()],
-    }
-    digest = hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:32]
+    key_data = [str(jax.random.key_impl(key)), np.asarray(jax.random.key_data(key)).tolist()]
+    digest = step_export.cache_key({"arch": arch, "key": key_data})
     path = os.path.join(folder, f"init-{arch}-{digest}.safetensors")
     with contextlib.suppress(OSError, ValueError):
         params, state = model.load(path)
