@@ -34,9 +34,7 @@ _settings: dict = {}
 def cpu_info() -> dict:
     """{"model": CPU model name, "cores": logical CPUs, "flags": sorted instruction-set flags of interest} (Linux:
     /proc/cpuinfo; elsewhere the model from the platform module and no flags)."""
-    import platform as _platform
-
-    model, flags = _platform.processor() or _platform.machine(), set()
+    model, flags = None, set()
     try:
         with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
             for line in f:
@@ -48,6 +46,10 @@ def cpu_info() -> dict:
                     flags = set(value.split())
     except OSError:
         pass
+    if model is None:  # platform.processor() runs `uname -p` in a subprocess: only where /proc/cpuinfo has no model
+        import platform as _platform
+
+        model = _platform.processor() or _platform.machine()
     interesting = ("avx2", "fma", "avx512f", "avx512bw", "avx512vl", "avx512dq", "avx512_bf16", "avx512_fp16",
                    "avx512_vnni", "amx_bf16", "amx_tile")  # fmt: skip
     return {"model": model, "cores": os.cpu_count() or 1, "flags": [f for f in interesting if f in flags]}
