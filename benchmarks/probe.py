@@ -60,8 +60,10 @@ def compile_probe(args) -> dict:
 
 def warm_start_probe(args) -> dict:
     """What train.py does before its first step runs, in parts: import (jax, pcjax's step modules), setup (model
-    and inputs), prepare (the exported step: key, read or export; pcjax.step_export) and the first call (lower the
-    wrapper, compile it or load it from the compilation cache, run the step), with both caches under --cache."""
+    and inputs), prepare (the exported step: key, read or export; pcjax.step_export), and the first call (lower the
+    wrapper, compile it or load it from the compilation cache, run the step), with both caches under --cache.
+    Where the step is cached, prepare is load_in_background's read and lowering (train.py then reads its data
+    while the executable loads) and the first call waits for the load."""
     clock = Timer()
     os.environ["PCJAX_COMPILATION_CACHE"] = os.path.join(args.cache, "jax")
     os.environ["XDG_CACHE_HOME"] = args.cache
@@ -77,13 +79,12 @@ def warm_start_probe(args) -> dict:
     step = ts.exported_recipe_step(lr_feat=1.0, config=ts.StepConfig(), folder=step_export.cache_folder())
     jax.block_until_ready((carry, batch))
     setup_s = clock.lap()
-    leaves, treedef = jax.tree.flatten((*carry, batch))
-    step._prepare(leaves, treedef, len(jax.tree.leaves(carry)), jax.tree.structure(carry))
+    background = step.load_in_background(tuple(carry), batch)
     prepare_s = clock.lap()
     jax.block_until_ready(step(*carry, batch))
     first_call_s = clock.lap()
     return {"import_s": import_s, "setup_s": setup_s, "prepare_s": prepare_s, "first_call_s": first_call_s,
-            "source": step.source, "peak_rss_mb": rss_mib(peak=True)}  # fmt: skip
+            "source": step.source, "loaded_in_background": background, "peak_rss_mb": rss_mib(peak=True)}  # fmt: skip
 
 
 def rss_probe(args) -> dict:

@@ -4,8 +4,10 @@ JAX's persistent compilation cache (pcjax.platform) skips XLA's compile, but its
 program, so every start still traces and lowers the step: 2.6-5.0 s for ResNet-50 at 224 px (benchmarks/README.md).
 `ExportedStep` traces it the first time, serialises the lowered program with `jax.export` into
 `$XDG_CACHE_HOME/pcjax/steps/` (else ~/.cache/pcjax/steps; PCJAX_COMPILATION_CACHE=0 turns this off with the
-compilation cache), and later starts deserialise it instead (about 0.3 s), then compile it (a compilation-cache hit
-from the second start on).
+compilation cache), and later starts deserialise it instead, lower the small wrapper around it (0.3-0.4 s for the
+demo) and compile it: a compilation-cache hit from the second start on, in which XLA loads the cached executable
+(0.8-1.0 s for the demo). `load_in_background` does the last part on a thread, so that train.py reads its data
+meanwhile (benchmarks/README.md, "Loading the step while the data is read").
 
 The file's name is a digest of everything that shapes the program: pcjax's source (every .py and .cc file of the
 package), the jax and jaxlib versions, XLA_FLAGS, which dtypes run on oneDNN and whether the CPU has AVX-512 (both
@@ -20,6 +22,7 @@ import hashlib
 import importlib.metadata
 import json
 import os
+import threading
 from importlib import resources
 
 import jax
@@ -89,6 +92,11 @@ def step_key(static: tuple, leaves, treedef) -> str:
     )
 
 
+def _avals(leaves) -> list:
+    """jax.ShapeDtypeStruct of each leaf (array or ShapeDtypeStruct), keeping its sharding (None for numpy)."""
+    return [jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None)) for x in leaves]
+
+
 class ExportedStep:
     """step(params, state, opt_state, batch) -> (params, state, opt_state, metrics), inputs and outputs with a
     leading device axis of 1 (train_step.replicate / shard), params, state and opt_state donated: the program of
@@ -99,22 +107,70 @@ class ExportedStep:
     def __init__(self, function, axis_name: str, static: tuple, folder: str | None):
         self._vmapped = jax.vmap(function, axis_name=axis_name)
         self._static, self._folder = static, folder
-        self._compiled = self._carry_treedef = self._metric_names = None
+        self._compiled = self._carry_treedef = self._metric_names = self._avals = self._treedef = None
+        self._loading = None  # (thread, outcome) while load_in_background's compile runs
         self.source = None  # "exported" or "cache": how the program was obtained (after the first call)
 
     def __call__(self, params, state, opt_state, batch):
         carry = (params, state, opt_state)
         leaves, treedef = jax.tree.flatten((*carry, batch))
+        if self._loading is not None and not self._finish_loading(leaves, treedef):
+            self._compiled = None  # compiled for other inputs than these
         if self._compiled is None:
-            self._prepare(leaves, treedef, len(jax.tree.leaves(carry)), jax.tree.structure(carry))
+            lowered = self._prepare(_avals(leaves), treedef, len(jax.tree.leaves(carry)), jax.tree.structure(carry))
+            self._compiled = lowered.compile()
         out = self._compiled(*leaves)
         n = len(out) - len(self._metric_names)
         return (*jax.tree.unflatten(self._carry_treedef, out[:n]), dict(zip(self._metric_names, out[n:], strict=True)))
 
-    def _prepare(self, leaves, treedef, num_carry: int, carry_treedef):
-        avals = [jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None)) for x in leaves]
-        key = step_key(self._static, leaves, treedef)
-        path = None if self._folder is None else os.path.join(self._folder, f"step-{key}")
+    def load_in_background(self, carry: tuple, batch) -> bool:
+        """Where the program for inputs like (carry, batch) is already in the cache folder: read and lower it now,
+        then compile it on a thread (XLA loading its cached executable, 0.8-1.0 s for the demo, without Python's
+        lock) while the caller goes on with its setup; the first call waits for it. carry (params, state,
+        opt_state) and batch: arrays or jax.ShapeDtypeStruct with the first call's shapes, dtypes and shardings.
+        Returns whether it started: not where nothing is cached (an export and a full compile would outlast any
+        error the caller's setup may still raise)."""
+        leaves, treedef = jax.tree.flatten((*carry, batch))
+        path = self._path(leaves, treedef)
+        if path is None or self._compiled is not None or self._loading is not None or not os.path.exists(path + ".bin"):
+            return False
+        lowered = self._prepare(_avals(leaves), treedef, len(jax.tree.leaves(carry)), jax.tree.structure(carry))
+        outcome = {}
+
+        def compile_program():
+            try:
+                outcome["compiled"] = lowered.compile()
+            except BaseException as error:  # raised again by the first call
+                outcome["error"] = error
+
+        thread = threading.Thread(target=compile_program, name="pcjax-step-compile")
+        thread.start()
+        self._loading = (thread, outcome)
+        return True
+
+    def _finish_loading(self, leaves, treedef) -> bool:
+        """Wait for load_in_background's compile (raising its error); whether it was for inputs like these (their
+        tree, shapes and dtypes)."""
+        thread, outcome = self._loading
+        thread.join()
+        self._loading = None
+        if "error" in outcome:
+            raise outcome["error"]
+        self._compiled = outcome["compiled"]
+        return treedef == self._treedef and [(x.shape, x.dtype) for x in leaves] == [
+            (a.shape, a.dtype) for a in self._avals
+        ]
+
+    def _path(self, leaves, treedef) -> str | None:
+        """The cache file (without .bin / .json) of the program for these inputs, None without a cache folder."""
+        if self._folder is None:
+            return None
+        return os.path.join(self._folder, f"step-{step_key(self._static, leaves, treedef)}")
+
+    def _prepare(self, avals, treedef, num_carry: int, carry_treedef):
+        """The program for these inputs (jax.stages.Lowered), read from the cache folder, else exported (and kept
+        there)."""
+        path = self._path(avals, treedef)
         exported, names = self._read(path) if path else (None, None)
         if exported is None:
             exported, names = self._export(avals, treedef, num_carry)
@@ -124,7 +180,8 @@ class ExportedStep:
         else:
             self.source = "cache"
         self._carry_treedef, self._metric_names = carry_treedef, names
-        self._compiled = jax.jit(exported.call, donate_argnums=tuple(range(num_carry)))
+        self._avals, self._treedef = avals, treedef
+        return jax.jit(exported.call, donate_argnums=tuple(range(num_carry))).lower(*avals)
 
     def _export(self, avals, treedef, num_carry: int):
         names = []

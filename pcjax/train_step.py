@@ -271,6 +271,20 @@ def replicate(tree, devices=None):
     return jax.tree.map(put, tree)
 
 
+def replicated_shapes(tree, devices=None):
+    """jax.ShapeDtypeStruct of each leaf of replicate(tree, devices), its sharding included; nothing is copied."""
+    devices = list(devices or jax.local_devices())
+    sharding = _device_axis_sharding(devices)
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct((len(devices), *np.shape(x)), x.dtype, sharding=sharding), tree)
+
+
+def recipe_carry_shapes(params, state, *, lr_feat: float, devices=None, weight_decay: float = 5e-4):
+    """replicated_shapes of (params, state, opt_state) for recipe_step's optimiser: the rates and the decay step
+    are values in its state, so only frozen-or-not (lr_feat 0) shapes it. Nothing is computed or copied."""
+    optimizer = make_optimizer(lr=1.0, lr_feat=lr_feat, decay_step=0, weight_decay=weight_decay)
+    return replicated_shapes((params, state, jax.eval_shape(optimizer.init, params)), devices)
+
+
 def shard(tree, devices=None):
     """Put leaves with a leading device axis (e.g. a `device_batch`) on the local devices, slice k on device k."""
     devices = list(devices or jax.local_devices())
@@ -301,4 +315,15 @@ def device_batch(batch: dict, num_devices: int) -> dict:
         "views": np.stack([split(batch[n]) for n in names], axis=1),
         "angles": np.stack([split(batch[f"angles_{n}"]) for n in names], axis=1),
         "positive": split(batch["positive"]),
+    }
+
+
+def device_batch_shapes(b: int, image_size: int, views: tuple, num_devices: int) -> dict:
+    """jax.ShapeDtypeStruct of each entry of device_batch's result for a loader batch of b samples of
+    image_size px with these pose views (pcjax.pose.pose_views), before it reaches the devices."""
+    d, per, image = num_devices, b // num_devices, (image_size, image_size, 3)
+    return {
+        "views": jax.ShapeDtypeStruct((d, len(views), per, *image), np.float32),
+        "angles": jax.ShapeDtypeStruct((d, len(views), per, 3), np.float32),
+        "positive": jax.ShapeDtypeStruct((d, per, *image), np.float32),
     }

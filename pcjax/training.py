@@ -36,6 +36,7 @@ from pcjax.data import loader
 from pcjax.data import table as tables
 from pcjax.files import LOCK_FILE, atomic_write_json
 from pcjax.metrics import format_table
+from pcjax.pose import pose_views
 from pcjax.pretrain.weights import load_init  # a pcjax weights file, or a torch checkpoint (MoCo) through convert/
 from pcjax.runlog import Progress, RunLog, format_duration, read_jsonl
 
@@ -356,7 +357,19 @@ def setup(
     logged, not refused) must be the run's. Returns (Setup, State at the starting step)."""
     process_index, process_count = jax.process_index(), jax.process_count()
     devices = jax.local_devices()
-    loader.local_batch(config.bs, process_count, len(devices))
+    b = loader.local_batch(config.bs, process_count, len(devices))
+    key = jax.random.key(config.seed)
+    params, state = initial_model(config, key, log)
+    exported = None
+    if len(devices) == 1 and process_count == 1:  # a program jax.export can keep, so later starts skip the trace
+        exported = ts.exported_recipe_step(
+            lr_feat=config.lr_feat, config=config.step_config(), folder=step_export.cache_folder()
+        )
+        exported.load_in_background(  # a cached program loads while the data is read (pcjax.step_export)
+            ts.recipe_carry_shapes(params, state, lr_feat=config.lr_feat, devices=devices),
+            ts.device_batch_shapes(b, config.image_size, pose_views(flip=config.flip, rot=config.rot), len(devices)),
+        )
+
     entry, table_path, root, train_rows, val_groups, val_rows, order, left_out = _read_rows(config, log)
     data = data_fingerprint(train_rows, val_rows, root)
     paper = evaluation.read_paper_tables() if config.eval else {}
@@ -367,16 +380,10 @@ def setup(
         )
     total_steps = config.epochs * per_epoch if config.steps is None else min(config.steps, config.epochs * per_epoch)
     decay_step = ts.decay_step_of(config.lr_step, per_epoch)
-
-    key = jax.random.key(config.seed)
-    params, state = initial_model(config, key, log)
     optimizer, p_step = ts.recipe_step(
         lr=config.lr, lr_feat=config.lr_feat, decay_step=decay_step, config=config.step_config()
     )
-    if len(devices) == 1 and process_count == 1:  # a program jax.export can keep, so later starts skip the trace
-        p_step = ts.exported_recipe_step(
-            lr_feat=config.lr_feat, config=config.step_config(), folder=step_export.cache_folder()
-        )
+    p_step = exported or p_step
     opt_state = jax.jit(optimizer.init)(params)  # one compiled program, not an eager zeros_like per leaf shape
 
     step, last_saved = 0, checkpoint.latest(config.run_folder) if resume else None

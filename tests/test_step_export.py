@@ -70,6 +70,11 @@ def assert_steps_close(got, want):
     assert loose < 0.01 * total, f"{loose} of {total} parameters more than 10 % of an update apart"
 
 
+def shapes_of(tree):
+    """Each leaf's jax.ShapeDtypeStruct, its sharding kept."""
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), tree)
+
+
 def exported(folder, config=ts.StepConfig()):
     return ts.exported_recipe_step(lr_feat=LR, config=config, folder=None if folder is None else str(folder))
 
@@ -90,6 +95,17 @@ def test_the_exported_step_takes_the_pmapped_steps_and_a_later_start_reads_it_ba
     repeat = steps(again, carry, batch, n=1)
     assert again.source == "cache"
     for g, w in zip(jax.tree.leaves(repeat), jax.tree.leaves(got), strict=True):
+        np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
+
+    # a later start that loads the program while it reads its data (training.setup): from shapes alone
+    background, prepared = exported(tmp_path), []
+    shapes = (ts.recipe_carry_shapes(*carry[:2], lr_feat=LR, devices=ONE), shapes_of(batch))
+    assert background.load_in_background(*shapes)
+    with pytest.MonkeyPatch.context() as patch:  # the first call takes the program loaded in the background
+        patch.setattr(background, "_prepare", lambda *a: prepared.append(a))
+        loaded = steps(background, carry, batch, n=1)
+    assert background.source == "cache" and prepared == []
+    for g, w in zip(jax.tree.leaves(loaded), jax.tree.leaves(got), strict=True):
         np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
 
 
@@ -122,6 +138,32 @@ def test_what_shapes_the_step_names_its_file_and_a_damaged_file_is_exported_agai
     steps(again, carry, batch)
     assert again.source == "exported"
     assert step_export.ExportedStep._read(str(tmp_path / binary[:-4]))[0] is not None  # rewritten whole
+
+
+def test_loading_in_the_background_starts_only_for_a_cached_program(tmp_path):
+    carry, batch = inputs()
+    shapes = (ts.recipe_carry_shapes(*carry[:2], lr_feat=LR, devices=ONE), shapes_of(batch))
+    assert not exported(None).load_in_background(*shapes)  # no cache folder: nothing kept to load
+    assert not exported(tmp_path).load_in_background(*shapes)  # nothing cached yet: the first call exports
+    assert os.listdir(tmp_path) == []
+
+
+def test_a_failed_background_compile_is_raised_by_the_first_call(tmp_path, monkeypatch):
+    carry, batch = inputs()
+    shapes = (ts.recipe_carry_shapes(*carry[:2], lr_feat=LR, devices=ONE), shapes_of(batch))
+    step = exported(tmp_path)
+    leaves, treedef = jax.tree.flatten((*shapes[0], shapes[1]))
+    open(step._path(leaves, treedef) + ".bin", "wb").close()  # as if cached: the thread is started
+
+    class Lowered:
+        def compile(self):
+            raise RuntimeError("out of memory while loading")
+
+    monkeypatch.setattr(step, "_prepare", lambda *a: Lowered())
+    assert step.load_in_background(*shapes)
+    with pytest.raises(RuntimeError, match="out of memory while loading"):
+        step(*ts.replicate(carry, ONE), batch)
+    assert step._loading is None
 
 
 def test_the_cache_folder_follows_the_compilation_cache_setting(tmp_path):

@@ -9,7 +9,7 @@ import optax
 import pytest
 import torch
 
-from pcjax import model, onednn
+from pcjax import model, onednn, pose
 from pcjax import train_step as ts
 from pcjax.data import loader
 from reference.torch_models import random_head, random_resnet
@@ -413,3 +413,27 @@ def test_replicate_roundtrip():
     back = ts.unreplicate(replicated)
     np.testing.assert_array_equal(back["a"], tree["a"])
     assert back["b"]["c"] == 7
+
+
+@pytest.mark.parametrize("frozen", [False, True])
+def test_the_carry_and_batch_shapes_are_those_of_the_arrays_the_step_gets(frozen):
+    """recipe_carry_shapes and device_batch_shapes (what training.setup loads the exported step for, before any
+    array exists): the shapes, dtypes and shardings of replicate's and device_batch's results."""
+    devices = jax.local_devices()[:1]
+    params, state = jax.jit(model.init, static_argnums=1)(jax.random.key(3), "resnet18")
+    lr_feat = 0.0 if frozen else 1e-3
+    optimizer, _ = ts.recipe_step(lr=1e-3, lr_feat=lr_feat, decay_step=7, config=ts.StepConfig())
+    arrays = ts.replicate((params, state, optimizer.init(params)), devices)
+    shapes = ts.recipe_carry_shapes(params, state, lr_feat=lr_feat, devices=devices)
+    assert jax.tree.structure(shapes) == jax.tree.structure(arrays)
+    for got, want in zip(jax.tree.leaves(shapes), jax.tree.leaves(arrays), strict=True):
+        assert (got.shape, got.dtype, got.sharding) == (want.shape, want.dtype, want.sharding)
+
+    rng = np.random.default_rng(3)
+    for flip, rot in ((True, 15.0), (False, 15.0), (True, 0.0), (False, 0.0)):
+        views = pose.pose_views(flip=flip, rot=rot)
+        batch = {n: rng.normal(size=(4, 24, 24, 3)).astype(np.float32) for n in (*views, "positive")}
+        batch.update({f"angles_{n}": rng.normal(size=(4, 3)).astype(np.float32) for n in views})
+        want = ts.device_batch(batch, 2)
+        got = ts.device_batch_shapes(4, 24, views, 2)
+        assert {k: (v.shape, v.dtype) for k, v in got.items()} == {k: (v.shape, v.dtype) for k, v in want.items()}
