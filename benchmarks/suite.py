@@ -1,6 +1,7 @@
 """`python -m benchmarks`: pcjax against the paper's PyTorch recipe at the paper's size, side by side, one process.
 
     python -m benchmarks [--quick] [--json out.json] [--markdown table.md] [--reps N]
+    python -m benchmarks --only train|inference [--batch 8]   # one paper-size figure, float32 rows only
 
 For every figure both implementations are built on the same weights and inputs (benchmarks/workloads.py), warmed
 up, then timed in alternating repetitions (pcjax, PyTorch, PyTorch variant, ..., rotating who goes first), so that
@@ -11,7 +12,9 @@ run in fresh interpreters (benchmarks/probe.py). --quick: the paper-size train s
 the MoCo v2 pretraining step at B = 2 (ResNet-50, 224 px, K = 65536) and the warm compile (under 3 minutes on 2
 cores once the cache is warm, about two cold compiles more the first time); the full run adds B = 8, inference at
 B = 32, the small-size extras, bf16 rows, the MoCo v2 step at B = 8, cold compile, peak RSS and the loader and
-convert benchmarks.
+convert benchmarks. --only: the train or the inference figure at one batch with its float32 variants (torch eager,
+channels_last; inference also `jit.freeze`), for CPUs without a bf16 instruction set, where torch's emulated bf16
+steps take minutes each at B = 8 and are no one's fastest setting (benchmarks/README.md, "A third CPU").
 
 Timings are only worth reading on a quiet machine: the load average is printed with every figure.
 """
@@ -139,19 +142,21 @@ def _print_rows(title, rows, load_before):
             print(f"    pcjax / {r['name']}: {r['pcjax_ratio']:.2f} ({spread})")
 
 
-def train_figure(arch, size, b, reps, *, extras=False) -> dict:
-    """pcjax's step against PyTorch eager NCHW (the reference), plus channels_last and bf16 rows when extras."""
+def train_figure(arch, size, b, reps, *, extras=False, bf16=True) -> dict:
+    """pcjax's step against PyTorch eager NCHW (the reference), plus channels_last and (bf16) bf16 rows when
+    extras."""
     from benchmarks import workloads as w
 
     models = w.torch_models(arch)
     trees = w.jax_trees(*models)
     runs, compile_s = {}, {}
     runs["pcjax"], compile_s["pcjax"] = w.jax_train_step(arch, size, b, trees=trees)
-    if extras:
+    if extras and bf16:
         runs["pcjax bf16"], compile_s["pcjax bf16"] = w.jax_train_step(arch, size, b, "bf16", trees=trees)
     runs["torch eager"] = w.torch_train_step(arch, size, b, models=w.torch_models(arch))
     if extras:
         runs["torch channels_last"] = w.torch_train_step(arch, size, b, channels_last=True, models=w.torch_models(arch))
+    if extras and bf16:
         runs["torch bf16 autocast"] = w.torch_train_step(arch, size, b, bf16=True, models=w.torch_models(arch))
         runs["torch bf16 channels_last"] = w.torch_train_step(
             arch, size, b, bf16=True, channels_last=True, models=w.torch_models(arch)
@@ -181,17 +186,18 @@ def timed_rows(runs: dict, reps: int, items: int, unit: str, title: str) -> dict
             "load_before": load_before, "load_after": os.getloadavg()[0]}  # fmt: skip
 
 
-def inference_figure(arch, size, b, reps) -> dict:
+def inference_figure(arch, size, b, reps, *, bf16=True) -> dict:
+    """pcjax's inference against torch eager, channels_last and `jit.freeze`, and (bf16) the last two in bf16."""
     from benchmarks import workloads as w
 
     models = w.torch_models(arch)
     trees = w.jax_trees(*models)
     runs = {}
     runs["pcjax"], first = w.jax_inference(arch, size, b, trees=trees)
-    for mode, bf16 in (("eager", False), ("channels_last", False), ("jit.freeze", False), ("channels_last", True),
-                       ("jit.freeze", True)):  # fmt: skip
-        name = f"torch {'bf16 ' if bf16 else ''}{mode}"
-        runs[name] = w.torch_inference(arch, size, b, mode=mode, bf16=bf16, models=w.torch_models(arch))
+    modes = [("eager", False), ("channels_last", False), ("jit.freeze", False)]
+    for mode, half in modes + ([("channels_last", True), ("jit.freeze", True)] if bf16 else []):
+        name = f"torch {'bf16 ' if half else ''}{mode}"
+        runs[name] = w.torch_inference(arch, size, b, mode=mode, bf16=half, models=w.torch_models(arch))
     title = f"inference (eval, batch norm folded on the pcjax side), {arch} {size}px, B = {b}"
     return {"figure": "inference", "arch": arch, "size": size, "batch": b, "first_call_s": first,
             **timed_rows(runs, reps, b, "images/s", title)}  # fmt: skip
@@ -359,6 +365,8 @@ def main(argv=None) -> int:
     parser.add_argument("--json", help="write the full report (every repetition's time) to this file")
     parser.add_argument("--markdown", help="write the Markdown table to this file")
     parser.add_argument("--reps", type=int_at_least(1), help="timed repetitions per figure (default: 3 quick, 5 full)")
+    parser.add_argument("--only", choices=("train", "inference"), help="one paper-size figure, float32 rows only")
+    parser.add_argument("--batch", type=int_at_least(1), default=8, help="with --only: its batch (default 8)")
     args = parser.parse_args(argv)
     reps = args.reps or (3 if args.quick else 5)
     report = {"machine": machine(), "quick": args.quick, "reps": reps, "figures": []}
@@ -368,7 +376,11 @@ def main(argv=None) -> int:
           f"pcjax settings {m['pcjax_settings']}; {onednn_line(m['onednn'])}")  # fmt: skip
     clock = Timer()
     figs = report["figures"]
-    if args.quick:
+    if args.only == "train":
+        figs.append(train_figure("resnet50", 224, args.batch, reps, extras=True, bf16=False))
+    elif args.only == "inference":
+        figs.append(inference_figure("resnet50", 224, args.batch, reps, bf16=False))
+    elif args.quick:
         figs.append(train_figure("resnet50", 224, 2, reps, extras=True))
         figs.append(inference_figure("resnet50", 224, 8, reps))
         figs.append(moco_figure("resnet50", 224, 2, 65536, reps))

@@ -117,6 +117,39 @@ def test_workloads_time_each_framework_on_the_same_weights_at_a_tiny_size():
         assert rows["pcjax"]["ratio"] == pytest.approx(rows[reference]["pcjax_ratio"])  # one pairing, two views
 
 
+@pytest.mark.parametrize("only, rows", [
+    ("train", {"pcjax", "torch eager", "torch channels_last"}),
+    ("inference", {"pcjax", "torch eager", "torch channels_last", "torch jit.freeze"}),
+])  # fmt: skip
+def test_only_runs_one_figure_at_the_given_batch_with_its_float32_rows(only, rows, monkeypatch, tmp_path):
+    """--only builds one figure at --batch from the workloads (faked here: the paper's size takes minutes), no
+    bf16 variant, and times and reports exactly those rows."""
+    import json
+
+    from benchmarks import workloads
+
+    built = []
+
+    def step(label):
+        def build(arch, size, b, *args, **kwargs):
+            built.append((arch, size, b, "bf16" in args or kwargs.get("bf16", False)))
+            run = lambda: None  # noqa: E731
+            return (run, 0.5) if label.startswith("jax") else run
+
+        return build
+
+    for name in ("jax_train_step", "jax_inference", "torch_train_step", "torch_inference"):
+        monkeypatch.setattr(workloads, name, step(name))
+    monkeypatch.setattr(workloads, "torch_models", lambda arch: ("encoder", "head"))
+    monkeypatch.setattr(workloads, "jax_trees", lambda *models: ("params", "state"))
+    out = tmp_path / "report.json"
+    assert suite.main(["--only", only, "--batch", "3", "--reps", "1", "--json", str(out)]) == 0
+    assert set(built) == {("resnet50", 224, 3, False)} and len(built) == len(rows)
+    (figure,) = json.loads(out.read_text())["figures"]
+    assert (figure["figure"], figure["batch"]) == (only, 3)
+    assert {row["name"] for row in figure["rows"]} == {row["name"] for row in figure["steady_rows"]} == rows
+
+
 def test_allocator_table_has_a_row_per_allocator_and_setting():
     from benchmarks import allocators
 
