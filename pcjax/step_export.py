@@ -117,7 +117,8 @@ class ExportedStep:
         if self._loading is not None and not self._finish_loading(leaves, treedef):
             self._compiled = None  # compiled for other inputs than these
         if self._compiled is None:
-            lowered = self._prepare(_avals(leaves), treedef, len(jax.tree.leaves(carry)), jax.tree.structure(carry))
+            avals, path = _avals(leaves), self._path(leaves, treedef)
+            lowered = self._prepare(avals, treedef, len(jax.tree.leaves(carry)), jax.tree.structure(carry), path)
             self._compiled = lowered.compile()
         out = self._compiled(*leaves)
         n = len(out) - len(self._metric_names)
@@ -134,7 +135,7 @@ class ExportedStep:
         path = self._path(leaves, treedef)
         if path is None or self._compiled is not None or self._loading is not None or not os.path.exists(path + ".bin"):
             return False
-        lowered = self._prepare(_avals(leaves), treedef, len(jax.tree.leaves(carry)), jax.tree.structure(carry))
+        lowered = self._prepare(_avals(leaves), treedef, len(jax.tree.leaves(carry)), jax.tree.structure(carry), path)
         outcome = {}
 
         def compile_program():
@@ -167,10 +168,9 @@ class ExportedStep:
             return None
         return os.path.join(self._folder, f"step-{step_key(self._static, leaves, treedef)}")
 
-    def _prepare(self, avals, treedef, num_carry: int, carry_treedef):
-        """The program for these inputs (jax.stages.Lowered), read from the cache folder, else exported (and kept
-        there)."""
-        path = self._path(avals, treedef)
+    def _prepare(self, avals, treedef, num_carry: int, carry_treedef, path: str | None):
+        """The program for these inputs (jax.stages.Lowered), read from their cache file `path` (`_path`), else
+        exported (and kept there; None: kept nowhere)."""
         exported, names = self._read(path) if path else (None, None)
         if exported is None:
             exported, names = self._export(avals, treedef, num_carry)
