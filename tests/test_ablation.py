@@ -7,6 +7,7 @@ learning itself is checked by tests/test_learning.py.
 import dataclasses
 import json
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -167,3 +168,59 @@ def test_a_signal_stops_the_ablation_in_one_line_and_the_same_command_continues(
     assert "Traceback" not in err
     assert main(["--out", str(tmp_path), "--seeds", "1"]) == 0  # the interrupted run again, then the rest
     assert calls[2][0] == calls[1][0] and len(calls) == 1 + len(ablation.VARIANTS)
+
+
+def fake_train_with_weights(calls, weights_file):
+    """fake_train that also leaves final weights (a random ResNet-18) in the run folder, as a real run does."""
+    finishing = fake_train(calls)
+
+    def train(config, log, resume=False):
+        finishing(config, log, resume)
+        shutil.copyfile(weights_file, os.path.join(config.run_folder, "weights.safetensors"))
+        return 0
+
+    return train
+
+
+def test_finished_runs_are_evaluated_once_on_the_images_beyond_the_benchmarks_own(tmp_path, monkeypatch, weights):
+    """The test set: a small procedural set (10 classes) standing in for the 40,000-image one, its first 30 images
+    standing in for the benchmark's own. Each run with weights gets a test.json counting only the later images'
+    base and novel objects; the test table comes above the validation table; a run without weights is named."""
+    from pcjax.data import procedural
+    from pcjax.data import table as tables
+
+    build = procedural.build_dataset
+    monkeypatch.setattr(procedural, "build_dataset", lambda folder, **kw: build(folder, **{**kw, "classes": 10}))
+    monkeypatch.setattr(procedural, "DEFAULT_IMAGES", 30)
+    calls = []
+    monkeypatch.setattr(training, "train", fake_train_with_weights(calls, weights[0]))
+    plan = ablation.run_configs(RECIPES["demo"], str(tmp_path), seeds=1)
+    fake_train(calls)(plan[1][2], None)  # angle + InfoNCE, seed 0 finished elsewhere: no weights here
+    ablation.run_ablation(RECIPES["demo"], str(tmp_path), seeds=1, say=lambda text: None, test_images=80)
+
+    table = tables.read_table(str(tmp_path / "test-set" / "annotations.csv"))
+    assert tables.num_rows(table) == 80
+    later = tables.rows_take(table, np.flatnonzero(table["im_name"].astype(int) >= 30))
+    val = later["set"] == "val"
+    expected = {
+        "base": int(sum(val & ~np.array([procedural.is_novel(c) for c in later["cls_name"]]))),
+        "novel": int(sum(val & np.array([procedural.is_novel(c) for c in later["cls_name"]]))),
+    }
+    assert expected["base"] > 0 and expected["novel"] > 0
+    with open(os.path.join(plan[0][2].run_folder, ablation.TEST_FILE)) as f:
+        result = json.load(f)["groups"]
+    assert {name: group["objects"] for name, group in result.items()} == expected
+    assert sum(c["n"] for c in result["novel"]["summary"]["classes"].values()) == expected["novel"]
+    assert not os.path.exists(os.path.join(plan[1][2].run_folder, ablation.TEST_FILE))
+
+    text = (tmp_path / "ablation.md").read_text()
+    assert text.index("Test set:") < text.index("Validation set:")
+    assert f"({expected['base']} base, {expected['novel']} novel objects)" in text
+    assert "No test result yet (1 of 6 runs): angle + InfoNCE, seed 0." in text
+    saved = json.loads((tmp_path / "ablation.json").read_text())
+    assert saved["test_results"]["angle only"][0]["novel"]["acc30"] == pytest.approx(
+        result["novel"]["summary"]["mean"]["acc30"]
+    )
+
+    monkeypatch.setattr(ablation, "evaluate_on_test", lambda *a, **k: pytest.fail("evaluated twice"))
+    ablation.run_ablation(RECIPES["demo"], str(tmp_path), seeds=1, say=lambda text: None, test_images=80)

@@ -13,8 +13,14 @@ interrupted ablation started again continues the unfinished run from its newest 
 ones; --seeds can grow between calls. --part K/N trains only runs K, K+N, K+2N, ... of the plan, so that N processes
 share one ablation folder (on 2 cores, two processes pinned to one core each train 1.3x as many 32 px ResNet-18
 steps per second as one process on both); each writes the report of every run finished so far when its part ends.
-Writes OUT/ablation.md (Acc30 / MedErr per group, mean ± standard deviation over seeds, each variant's difference
-to the angle-only runs of the same seeds with its standard error, beside the paper's Table 5), OUT/ablation.json,
+Every finished run whose weights are here is then evaluated on the test set as well (--test-images N, default
+TEST_IMAGES; procedural benchmark only): the base-class held-out instances and the novel classes in images
+DEFAULT_IMAGES to N − 1 of the procedural set, rendered once into OUT/test-set/, about 5.5 times as many objects as
+the validation set, so that a difference between variants is not lost in the sampling noise of a small evaluation
+set; the result is OUT/runs/<run>/test.json (laid out as eval.json).
+Writes OUT/ablation.md (the test set's table above the validation set's; in each: Acc30 / MedErr per group, mean ±
+standard deviation over seeds, each variant's difference to the angle-only runs of the same seeds with its standard
+error, beside the paper's Table 5), OUT/ablation.json,
 OUT/ablation.png (bars with error bars) and OUT/curves.png (every run's validation Acc30 per epoch); the table's
 "last 3 epochs" column is the largest range (max − min) of validation Acc30 over a run's last three epochs among the
 variant's runs: the convergence check.
@@ -40,6 +46,8 @@ VARIANTS = {
 }
 BASELINE = "angle only"
 SEEDS = 5
+TEST_IMAGES = 40_000  # procedural images rendered for the test set; the first DEFAULT_IMAGES are the benchmark's
+TEST_FILE = "test.json"
 QUICK_EPOCHS = 2
 
 
@@ -74,11 +82,92 @@ def is_finished(config: configs.TrainConfig) -> bool:
     return os.path.isfile(os.path.join(config.run_folder, "eval.json"))
 
 
-def run_results(config: configs.TrainConfig) -> dict:
-    """{group: {"acc30", "mederr"}} (class means) of a finished run, groups in eval.json's order."""
-    with open(os.path.join(config.run_folder, "eval.json")) as f:
+def run_results(config: configs.TrainConfig, file: str = "eval.json") -> dict:
+    """{group: {"acc30", "mederr"}} (class means) of a finished run, groups in the order of `file` (eval.json: the
+    validation set; TEST_FILE: the test set)."""
+    with open(os.path.join(config.run_folder, file)) as f:
         groups = json.load(f)["groups"]
     return {g: {k: groups[g]["summary"]["mean"][k] for k in ("acc30", "mederr")} for g in groups}
+
+
+def test_set_table(folder: str, images: int, say=print) -> str:
+    """The table of the procedural set of `images` images (the benchmark's seed, classes and size, so its first
+    procedural.DEFAULT_IMAGES images are the benchmark's own) in `folder`, rendered there first when absent."""
+    from pcjax.data import procedural
+    from pcjax.runlog import Progress
+
+    path = os.path.join(folder, "annotations.csv")
+    if not os.path.isfile(path):
+        say(f"rendering the test set: {images} procedural images into {folder}")
+        progress = Progress(images, label="rendering", every_s=10.0)
+        try:
+            procedural.build_dataset(
+                folder, images=images, size=procedural.DEFAULT_SIZE, workers=procedural.default_workers(),
+                progress=progress,
+            )  # fmt: skip
+        except FileExistsError:  # another part of the ablation rendered it meanwhile (whole: an atomic folder)
+            pass
+    return path
+
+
+def test_groups(entry, table, first_image: int) -> dict:
+    """The dataset's evaluation groups (entry.eval_groups: procedural base and novel) of the images of index
+    `first_image` and above (im_name is the index in the built-in sets): the images no run's validation saw."""
+    from pcjax.data import table as tables
+
+    later = np.array([int(name) >= first_image for name in table["im_name"].tolist()], dtype=bool)
+    return entry.eval_groups(tables.rows_take(table, np.flatnonzero(later)))
+
+
+def needs_test(config: configs.TrainConfig) -> bool:
+    """A finished run with its final weights here and no test result yet."""
+    folder = config.run_folder
+    return (
+        is_finished(config)
+        and os.path.isfile(os.path.join(folder, "weights.safetensors"))
+        and not os.path.isfile(os.path.join(folder, TEST_FILE))
+    )
+
+
+def evaluate_on_test(config: configs.TrainConfig, groups: dict, root: str, order=()) -> None:
+    """The run's final weights evaluated on `groups` ({name: rows} under `root`) -> TEST_FILE in its folder, laid
+    out as eval.json ({"groups": {name: {"summary", "objects"}}}), written atomically."""
+    from pcjax import evaluation
+    from pcjax.data import table as tables
+    from pcjax.files import atomic_write_json
+
+    params, state, info = evaluation.load_weights(os.path.join(config.run_folder, "weights.safetensors"))
+    evaluated = evaluation.evaluate_groups(
+        params, state, groups, root, order=order, batch_size=config.eval_bs, image_size=info["image_size"]
+    )
+    result = {
+        "groups": {
+            name: {"summary": group["summary"], "objects": tables.num_rows(group["rows"])}
+            for name, group in evaluated.items()
+        }
+    }
+    atomic_write_json(os.path.join(config.run_folder, TEST_FILE), result)
+
+
+def test_unfinished(plan: list, out: str, images: int, say=print) -> None:
+    """Evaluate every run of `plan` that needs_test on the test set: the evaluation groups of images
+    procedural.DEFAULT_IMAGES to `images` − 1 of the procedural set rendered in OUT/test-set (once)."""
+    from pcjax import datasets
+    from pcjax.data import procedural
+    from pcjax.data import table as tables
+
+    todo = [config for _, _, config in plan if needs_test(config)]
+    if not todo:
+        return
+    entry, table_path, root = datasets.resolve("procedural", os.path.join(out, "test-set"))
+    test_set_table(root, images, say)
+    table = tables.read_table(table_path, root=root)
+    groups = test_groups(entry, table, procedural.DEFAULT_IMAGES)
+    order = datasets.class_order(entry, table)
+    sizes = ", ".join(f"{tables.num_rows(rows)} {name}" for name, rows in groups.items())
+    for config in todo:
+        say(f"test set ({sizes} objects): {config.run_folder}")
+        evaluate_on_test(config, groups, root, order)
 
 
 def groups_of(results: dict) -> list:
@@ -161,8 +250,8 @@ def markdown(table: dict, paper: dict, heading: str, results: dict | None = None
     return "\n".join(lines) + "\n"
 
 
-def bar_plot(path: str, table: dict) -> None:
-    """Seen and unseen Acc30 per variant, mean with standard-deviation error bars -> PNG."""
+def bar_plot(path: str, table: dict, which: str = "validation set") -> None:
+    """Acc30 and MedErr per group and variant on `which` set, mean with standard-deviation error bars -> PNG."""
     from pcjax.files import save_figure_png
     from pcjax.report import pyplot
 
@@ -179,7 +268,7 @@ def bar_plot(path: str, table: dict) -> None:
         ax.set_xticks(x, names, rotation=30, ha="right", fontsize=8)
         ax.set_ylabel(label)
         ax.legend(fontsize=8)
-    fig.suptitle("loss ablation on the procedural benchmark (mean ± std over seeds)")
+    fig.suptitle(f"loss ablation on the procedural benchmark, {which} (mean ± std over seeds)")
     fig.tight_layout()
     save_figure_png(fig, path)
 
@@ -271,14 +360,15 @@ def train_unfinished(plan: list, say=print) -> None:
         say(f"  {format_duration(time.perf_counter() - started)} elapsed")
 
 
-def finished_results(plan: list) -> tuple:
-    """({name: [run_results of seed 0, 1, ... (None for a run not finished)]}, ["name, seed k" of each unfinished
-    run]). Position k is seed k, so that differences pair runs by seed."""
+def finished_results(plan: list, file: str = "eval.json") -> tuple:
+    """({name: [run_results of seed 0, 1, ... (None for a run without `file`)]}, ["name, seed k" of each run
+    without it]). Position k is seed k, so that differences pair runs by seed. `file`: eval.json (the validation
+    set; a run is finished once it has one) or TEST_FILE (the test set)."""
     results, missing = {}, []
     for name, seed, config in plan:
-        finished = is_finished(config)
-        results.setdefault(name, []).append(run_results(config) if finished else None)
-        if not finished:
+        present = os.path.isfile(os.path.join(config.run_folder, file))
+        results.setdefault(name, []).append(run_results(config, file) if present else None)
+        if not present:
             missing.append(f"{name}, seed {seed}")
     return results, missing
 
@@ -292,19 +382,48 @@ def largest_ranges(plan: list) -> dict:
     return {name: max((v for v in values if not np.isnan(v)), default=float("nan")) for name, values in ranges.items()}
 
 
+def test_heading(plan: list, images: int) -> str:
+    """The test table's heading: which images, how many objects per group (from a finished run's TEST_FILE)."""
+    from pcjax.data import procedural
+
+    counts = ""
+    for _, _, config in plan:
+        path = os.path.join(config.run_folder, TEST_FILE)
+        if os.path.isfile(path):
+            with open(path) as f:
+                groups = json.load(f)["groups"]
+            counts = " (" + ", ".join(f"{g['objects']} {name}" for name, g in groups.items()) + " objects)"
+            break
+    return (
+        f"Test set: the base-class held-out instances and the novel classes in procedural images "
+        f"{procedural.DEFAULT_IMAGES}-{images - 1}{counts}, images no run saw in training or validation."
+    )
+
+
 def run_ablation(
-    base: configs.TrainConfig, out: str, seeds: int, say=print, train: bool = True, part: tuple = (0, 1)
+    base: configs.TrainConfig,
+    out: str,
+    seeds: int,
+    say=print,
+    train: bool = True,
+    part: tuple = (0, 1),
+    test_images: int = 0,
 ) -> dict:
     """Train every unfinished run of the plan (resuming an interrupted one; only this process's share of it with
-    part=(K, N), plan_part), then write the table and plots of every finished run. train=False writes them from
-    the finished runs only, naming the missing ones under the table (a partial ablation). Returns the aggregated
-    table."""
+    part=(K, N), plan_part), evaluate each finished run with its weights here on the test set (test_images > 0, the
+    procedural benchmark: test_unfinished), then write the tables and plots of every finished run: the test set's
+    (where runs have one) above the validation set's. train=False writes them from the finished runs only, naming
+    the missing ones under each table (a partial ablation). Returns the aggregated table (the test set's where any
+    run has one, else the validation set's)."""
     from pcjax import evaluation
     from pcjax.files import atomic_write_bytes, atomic_write_json
 
     plan = run_configs(base, out, seeds)
     if train:
         train_unfinished(plan_part(plan, part), say)
+    testing = test_images > 0 and base.dataset == "procedural"
+    if testing:
+        test_unfinished(plan, out, test_images, say)
     results, missing = finished_results(plan)
     table = aggregate(results)
     paper = evaluation.read_paper_tables().get("ablation_loss", {})
@@ -313,14 +432,24 @@ def run_ablation(
         + (f" ({base.steps} steps)" if base.steps else "")
         + f", {seeds} seed(s) per variant; paper: Pascal3D+ and Pix3D (Table 5)."
     )
-    text = markdown(table, paper, heading, results, largest_ranges(plan))
+    ranges = largest_ranges(plan)
+    text = markdown(table, paper, "Validation set: " + heading, results, ranges)
     if missing:
         text += f"\nNot run yet ({len(missing)} of {len(plan)} runs): " + "; ".join(missing) + ".\n"
+    test_results, untested = finished_results(plan, TEST_FILE) if testing else ({}, [])
+    test_table = aggregate(test_results)
+    if test_table:
+        test_text = markdown(test_table, paper, f"{test_heading(plan, test_images)} {heading}", test_results, ranges)
+        if untested:
+            test_text += f"\nNo test result yet ({len(untested)} of {len(plan)} runs): " + "; ".join(untested) + ".\n"
+        text = test_text + "\n" + text
     atomic_write_bytes(os.path.join(out, "ablation.md"), text.encode())
     atomic_write_json(
-        os.path.join(out, "ablation.json"), {"table": table, "results": results, "config": base.as_dict()}
-    )
-    bar_plot(os.path.join(out, "ablation.png"), table)
+        os.path.join(out, "ablation.json"),
+        {"table": table, "results": results, "test_table": test_table, "test_results": test_results,
+         "config": base.as_dict()},
+    )  # fmt: skip
+    bar_plot(os.path.join(out, "ablation.png"), test_table or table, "test set" if test_table else "validation set")
     curves_plot(os.path.join(out, "curves.png"), plan)
     say(text)
-    return table
+    return test_table or table

@@ -35,6 +35,12 @@ def main(argv=None) -> int:
         help="K/N: train only runs K, K+N, ... of the plan (N processes share the folder; default 0/1: all)",
     )
     parser.add_argument(
+        "--test-images",
+        type=int_at_least(0),
+        help=f"procedural images rendered for the test set (default {ablation.TEST_IMAGES}; --quick: 0, none): "
+        "every finished run is also evaluated on the base and novel objects beyond the benchmark's own images",
+    )
+    parser.add_argument(
         "--report-only", action="store_true", help="train nothing: the table and plots of the finished runs so far"
     )
     args = parser.parse_args(argv)
@@ -45,7 +51,10 @@ def main(argv=None) -> int:
         parser.error("--seeds and --epochs must be >= 1")
     base = ablation.with_epochs(recipe, epochs)
     try:
-        ablation.run_ablation(base, args.out, seeds, train=not args.report_only, part=args.part)
+        test_images = args.test_images if args.test_images is not None else 0 if args.quick else ablation.TEST_IMAGES
+        ablation.run_ablation(
+            base, args.out, seeds, train=not args.report_only, part=args.part, test_images=test_images
+        )
     except ablation.Stopped as stopped:
         print(f"ablation: {stopped}", file=sys.stderr)
         return stopped.exit_code
