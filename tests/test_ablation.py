@@ -42,6 +42,7 @@ def test_every_variant_and_seed_runs_once_and_a_restart_skips_finished_runs(tmp_
     assert "| angle + PoseNCE linear | 2 | 0.550 ± 0.071 |" in text and "0.85 | 9.6 | 0.62 | 29.3 |" in text
     assert "| +0.300 ± 0.000 |" in text  # paired by seed: PoseNCE − angle only is 0.3 at both seeds
     assert (tmp_path / "ablation.png").stat().st_size > 0 and (tmp_path / "curves.png").stat().st_size > 0
+    assert (tmp_path / "differences.png").stat().st_size > 0
     os.remove(os.path.join(calls[3][0], "eval.json"))  # an unfinished run: the restart trains only that one
     calls.clear()
     ablation.run_ablation(RECIPES["demo"], str(tmp_path), seeds=2, say=lambda text: None)

@@ -21,7 +21,8 @@ set; the result is OUT/runs/<run>/test.json (laid out as eval.json).
 Writes OUT/ablation.md (the test set's table above the validation set's; in each: Acc30 / MedErr per group, mean ±
 standard deviation over seeds, each variant's difference to the angle-only runs of the same seeds with its standard
 error, beside the paper's Table 5), OUT/ablation.json,
-OUT/ablation.png (bars with error bars) and OUT/curves.png (every run's validation Acc30 per epoch); the table's
+OUT/ablation.png (bars with error bars), OUT/differences.png (each variant's paired difference to angle only, ± 2
+standard errors, per group and evaluation set) and OUT/curves.png (every run's validation Acc30 per epoch); the table's
 "last 3 epochs" column is the largest range (max − min) of validation Acc30 over a run's last three epochs among the
 variant's runs: the convergence check.
 """
@@ -273,6 +274,33 @@ def bar_plot(path: str, table: dict, which: str = "validation set") -> None:
     save_figure_png(fig, path)
 
 
+def differences_plot(path: str, sets: dict) -> None:
+    """Each variant's paired Acc30 difference to angle only per group, ± 2 standard errors, one marker per
+    evaluation set ({set name: {variant: [per-seed results or None]}}, e.g. test and validation) -> PNG."""
+    from pcjax.files import save_figure_png
+    from pcjax.report import pyplot
+
+    plt = pyplot()
+    groups = list(dict.fromkeys(g for results in sets.values() for g in groups_of(results)))
+    names = [v for v in VARIANTS if v != BASELINE]
+    fig, axes = plt.subplots(1, len(groups), figsize=(6.5 * len(groups), 4.5), squeeze=False)
+    for ax, group in zip(axes[0], groups, strict=True):
+        for k, (label, results) in enumerate(sets.items()):
+            diffs = differences(results, group)
+            y = np.arange(len(names)) + (k - (len(sets) - 1) / 2) * 0.25
+            means = [diffs.get(n, (np.nan,) * 3)[0] for n in names]
+            errors = [2 * np.nan_to_num(diffs.get(n, (np.nan,) * 3)[1]) for n in names]
+            seeds = max((diffs[n][2] for n in names if n in diffs), default=0)
+            ax.errorbar(means, y, xerr=errors, fmt="o", capsize=3, label=f"{label} ({seeds} seeds)")
+        ax.axvline(0.0, color="grey", lw=1)
+        ax.set_yticks(np.arange(len(names)), names, fontsize=8)
+        ax.invert_yaxis()
+        ax.set_xlabel(f"{group} Acc30 − angle only (paired by seed, ± 2 SE)")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    save_figure_png(fig, path)
+
+
 def curves_plot(path: str, plan: list, names=VARIANTS) -> None:
     """Validation Acc30 (class mean) per epoch of every run of `plan` [(name, seed, TrainConfig)] so far, one colour
     per name of `names`: one panel for all validation classes, one per evaluation group recorded every epoch
@@ -451,5 +479,7 @@ def run_ablation(
     )  # fmt: skip
     bar_plot(os.path.join(out, "ablation.png"), test_table or table, "test set" if test_table else "validation set")
     curves_plot(os.path.join(out, "curves.png"), plan)
+    sets = {"test set": test_results, "validation set": results} if test_table else {"validation set": results}
+    differences_plot(os.path.join(out, "differences.png"), sets)
     say(text)
     return test_table or table
