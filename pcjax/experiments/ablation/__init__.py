@@ -78,9 +78,14 @@ def run_configs(base: configs.TrainConfig, out: str, seeds: int) -> list:
     return plan
 
 
+def has_file(config: configs.TrainConfig, name: str) -> bool:
+    """Whether the run's folder holds `name` (eval.json, TEST_FILE, weights.safetensors)."""
+    return os.path.isfile(os.path.join(config.run_folder, name))
+
+
 def is_finished(config: configs.TrainConfig) -> bool:
     """A run is finished once its final evaluation (eval.json) is written."""
-    return os.path.isfile(os.path.join(config.run_folder, "eval.json"))
+    return has_file(config, "eval.json")
 
 
 def run_results(config: configs.TrainConfig, file: str = "eval.json") -> dict:
@@ -122,12 +127,7 @@ def test_groups(entry, table, first_image: int) -> dict:
 
 def needs_test(config: configs.TrainConfig) -> bool:
     """A finished run with its final weights here and no test result yet."""
-    folder = config.run_folder
-    return (
-        is_finished(config)
-        and os.path.isfile(os.path.join(folder, "weights.safetensors"))
-        and not os.path.isfile(os.path.join(folder, TEST_FILE))
-    )
+    return is_finished(config) and has_file(config, "weights.safetensors") and not has_file(config, TEST_FILE)
 
 
 def evaluate_on_test(config: configs.TrainConfig, groups: dict, root: str, order=()) -> None:
@@ -288,9 +288,9 @@ def differences_plot(path: str, sets: dict) -> None:
         for k, (label, results) in enumerate(sets.items()):
             diffs = differences(results, group)
             y = np.arange(len(names)) + (k - (len(sets) - 1) / 2) * 0.25
-            means = [diffs.get(n, (np.nan,) * 3)[0] for n in names]
-            errors = [2 * np.nan_to_num(diffs.get(n, (np.nan,) * 3)[1]) for n in names]
-            seeds = max((diffs[n][2] for n in names if n in diffs), default=0)
+            stats = [diffs.get(n, (np.nan, np.nan, 0)) for n in names]
+            means, errors = [m for m, _, _ in stats], [2 * np.nan_to_num(se) for _, se, _ in stats]
+            seeds = max((n for _, _, n in stats), default=0)
             ax.errorbar(means, y, xerr=errors, fmt="o", capsize=3, label=f"{label} ({seeds} seeds)")
         ax.axvline(0.0, color="grey", lw=1)
         ax.set_yticks(np.arange(len(names)), names, fontsize=8)
@@ -394,7 +394,7 @@ def finished_results(plan: list, file: str = "eval.json") -> tuple:
     set; a run is finished once it has one) or TEST_FILE (the test set)."""
     results, missing = {}, []
     for name, seed, config in plan:
-        present = os.path.isfile(os.path.join(config.run_folder, file))
+        present = has_file(config, file)
         results.setdefault(name, []).append(run_results(config, file) if present else None)
         if not present:
             missing.append(f"{name}, seed {seed}")
