@@ -225,3 +225,10 @@ def test_finished_runs_are_evaluated_once_on_the_images_beyond_the_benchmarks_ow
 
     monkeypatch.setattr(ablation, "evaluate_on_test", lambda *a, **k: pytest.fail("evaluated twice"))
     ablation.run_ablation(RECIPES["demo"], str(tmp_path), seeds=1, say=lambda text: None, test_images=80)
+
+
+def test_seeds_label_names_the_range_of_seeds_behind_the_differences():
+    assert ablation.seeds_label([4, 4, 4]) == "4 seeds"
+    assert ablation.seeds_label([4, 0, 3, 4]) == "3-4 seeds"  # a variant without pairs does not count
+    assert ablation.seeds_label([1, 1]) == "1 seed"
+    assert ablation.seeds_label([0, 0]) == "0 seeds"

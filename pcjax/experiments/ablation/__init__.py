@@ -274,6 +274,14 @@ def bar_plot(path: str, table: dict, which: str = "validation set") -> None:
     save_figure_png(fig, path)
 
 
+def seeds_label(counts: list) -> str:
+    """The seeds behind a set of paired differences, from each variant's number of pairs (0: none): "4 seeds", or
+    "3-4 seeds" where the variants have different numbers (a partial ablation)."""
+    present = sorted({n for n in counts if n}) or [0]
+    span = f"{present[0]}" if len(present) == 1 else f"{present[0]}-{present[-1]}"
+    return f"{span} seed" if span == "1" else f"{span} seeds"
+
+
 def differences_plot(path: str, sets: dict) -> None:
     """Each variant's paired Acc30 difference to angle only per group, ± 2 standard errors, one marker per
     evaluation set ({set name: {variant: [per-seed results or None]}}, e.g. test and validation) -> PNG."""
@@ -290,8 +298,8 @@ def differences_plot(path: str, sets: dict) -> None:
             y = np.arange(len(names)) + (k - (len(sets) - 1) / 2) * 0.25
             stats = [diffs.get(n, (np.nan, np.nan, 0)) for n in names]
             means, errors = [m for m, _, _ in stats], [2 * np.nan_to_num(se) for _, se, _ in stats]
-            seeds = max((n for _, _, n in stats), default=0)
-            ax.errorbar(means, y, xerr=errors, fmt="o", capsize=3, label=f"{label} ({seeds} seeds)")
+            seeds = seeds_label([n for _, _, n in stats])
+            ax.errorbar(means, y, xerr=errors, fmt="o", capsize=3, label=f"{label} ({seeds})")
         ax.axvline(0.0, color="grey", lw=1)
         ax.set_yticks(np.arange(len(names)), names, fontsize=8)
         ax.invert_yaxis()
