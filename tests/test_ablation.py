@@ -97,6 +97,15 @@ def test_report_only_tabulates_the_finished_runs_and_names_the_missing_ones(tmp_
 def test_a_difference_of_one_pair_says_so_instead_of_a_standard_error():
     assert ablation.difference_cell(0.0123, 0.0041, 3) == "+0.012 ± 0.004"
     assert ablation.difference_cell(-0.102, float("nan"), 1) == "-0.102 (1 seed)"
+    assert ablation.difference_cell(float("nan"), float("nan"), 0) == "–"
+
+
+def test_one_seed_shows_its_value_without_a_spread_and_no_baseline_no_difference():
+    run = lambda acc30, mederr: {"base": {"acc30": acc30, "mederr": mederr}}
+    results = {"angle + PoseNCE sqrt": [run(0.7331, 15.94)], "angle + InfoNCE": [run(0.5, 30.0), run(0.6, 20.0)]}
+    lines = ablation.markdown(ablation.aggregate(results), {}, "heading", results).splitlines()
+    assert "| angle + PoseNCE sqrt | 1 | 0.733 | 15.9 | – | – |" in lines
+    assert "| angle + InfoNCE | 2 | 0.550 ± 0.071 | 25.0 ± 7.1 | – | – |" in lines
 
 
 def test_differences_pair_runs_by_seed_when_some_are_not_finished():

@@ -212,8 +212,18 @@ def differences(results: dict, group: str, metric: str = "acc30", baseline: str 
 
 
 def difference_cell(mean: float, se: float, n: int) -> str:
-    """A paired difference for a table: "+0.012 ± 0.004", or "+0.012 (1 seed)" where one pair gives no SE."""
+    """A paired difference for a table: "+0.012 ± 0.004", "+0.012 (1 seed)" where one pair gives no SE, "–" where
+    no seed has both runs."""
+    if n == 0:
+        return "–"
     return f"{mean:+.3f} ± {se:.3f}" if n > 1 else f"{mean:+.3f} ({n} seed)"
+
+
+def spread_cell(mean: float, std: float, n: int, spec: str) -> str:
+    """A metric over seeds for a table: "0.781 ± 0.005" (mean ± std), the value alone for one seed, "–" for none."""
+    if n == 0:
+        return "–"
+    return f"{mean:{spec}} ± {std:{spec}}" if n > 1 else f"{mean:{spec}}"
 
 
 def markdown(table: dict, paper: dict, heading: str, results: dict | None = None, ranges: dict | None = None) -> str:
@@ -239,8 +249,7 @@ def markdown(table: dict, paper: dict, heading: str, results: dict | None = None
         seeds = max((v[2] for g in by_group.values() for v in g.values()), default=0)
         for group in groups:
             for metric, spec in (("acc30", ".3f"), ("mederr", ".1f")):
-                mean, std, _ = by_group.get(group, {}).get(metric, (float("nan"), float("nan"), 0))
-                cells.append(f"{mean:{spec}} ± {std:{spec}}")
+                cells.append(spread_cell(*by_group.get(group, {}).get(metric, (0.0, 0.0, 0)), spec))
         mean, se, n = diffs.get(variant, (float("nan"), float("nan"), 0))
         cells.append("–" if variant == BASELINE else difference_cell(mean, se, n))
         spread = (ranges or {}).get(variant, float("nan"))
