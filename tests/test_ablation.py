@@ -239,5 +239,5 @@ def test_finished_runs_are_evaluated_once_on_the_images_beyond_the_benchmarks_ow
 def test_seeds_label_names_the_range_of_seeds_behind_the_differences():
     assert ablation.seeds_label([4, 4, 4]) == "4 seeds"
     assert ablation.seeds_label([4, 0, 3, 4]) == "3-4 seeds"  # a variant without pairs does not count
-    assert ablation.seeds_label([1, 1]) == "1 seed"
+    assert ablation.seeds_label([1, 1]) == "1 seed, no SE"  # one pair: no standard error to draw
     assert ablation.seeds_label([0, 0]) == "0 seeds"

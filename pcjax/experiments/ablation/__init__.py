@@ -284,11 +284,12 @@ def bar_plot(path: str, table: dict, which: str = "validation set") -> None:
 
 
 def seeds_label(counts: list) -> str:
-    """The seeds behind a set of paired differences, from each variant's number of pairs (0: none): "4 seeds", or
-    "3-4 seeds" where the variants have different numbers (a partial ablation)."""
+    """The seeds behind a set of paired differences, from each variant's number of pairs (0: none): "4 seeds",
+    "3-4 seeds" where the variants have different numbers (a partial ablation), "1 seed, no SE" where every
+    difference is a single pair (drawn without error bars)."""
     present = sorted({n for n in counts if n}) or [0]
     span = f"{present[0]}" if len(present) == 1 else f"{present[0]}-{present[-1]}"
-    return f"{span} seed" if span == "1" else f"{span} seeds"
+    return "1 seed, no SE" if span == "1" else f"{span} seeds"
 
 
 def differences_plot(path: str, sets: dict) -> None:
