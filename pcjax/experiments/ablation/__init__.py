@@ -250,8 +250,7 @@ def markdown(table: dict, paper: dict, heading: str, results: dict | None = None
         for group in groups:
             for metric, spec in (("acc30", ".3f"), ("mederr", ".1f")):
                 cells.append(spread_cell(*by_group.get(group, {}).get(metric, (0.0, 0.0, 0)), spec))
-        mean, se, n = diffs.get(variant, (float("nan"), float("nan"), 0))
-        cells.append("–" if variant == BASELINE else difference_cell(mean, se, n))
+        cells.append(difference_cell(*diffs.get(variant, (0.0, 0.0, 0))))  # the baseline has no pairs: "–"
         spread = (ranges or {}).get(variant, float("nan"))
         cells.append("–" if np.isnan(spread) else f"{spread:.3f}")
         row = paper.get(VARIANTS[variant][1] or "", [None] * len(columns))
