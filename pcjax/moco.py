@@ -30,6 +30,7 @@ import numpy as np
 import optax
 
 from pcjax import model, nn
+from pcjax.train_step import global_norm
 
 AXIS = "batch"
 # Defaults of MoCo v2 (Chen et al. 2020; the official main_moco.py flags --mlp --aug-plus --cos --moco-t 0.2)
@@ -276,10 +277,6 @@ def _from_first_device(tree, axis_name):
     return tree if axis_name is None else jax.tree.map(lambda x: jax.lax.all_gather(x, axis_name)[0], tree)
 
 
-def _global_norm(tree):
-    return jnp.sqrt(sum(jnp.sum(jnp.square(x.astype(jnp.float32))) for x in jax.tree.leaves(tree)))
-
-
 def train_step(params, state, opt_state, batch, key, *, optimizer, config: StepConfig = StepConfig(), axis_name=None):
     """One MoCo v2 update (the module docstring's steps 1-6). key: the shuffle-BN key, the same on every device.
 
@@ -303,7 +300,7 @@ def train_step(params, state, opt_state, batch, key, *, optimizer, config: StepC
         },
         axis_name,
     )
-    grad_norm = _global_norm(grads)
+    grad_norm = global_norm(grads)
     finite = jnp.isfinite(metrics["loss"]) & jnp.isfinite(grad_norm)
     metrics = {**metrics, "grad_norm": grad_norm, "finite": finite.astype(jnp.float32)}
     new_params = {"encoder_q": q_params, "encoder_k": k_params}

@@ -172,8 +172,11 @@ def _pmean(tree, axis_name):
     return tree if axis_name is None else jax.lax.pmean(tree, axis_name)
 
 
-def _global_norm(tree):
-    return jnp.sqrt(sum(jnp.sum(jnp.square(x.astype(jnp.float32))) for x in jax.tree.leaves(tree)))
+def global_norm(tree):
+    """The L2 norm of all of tree's leaves together, in float32: one reduction over their concatenation, not one per
+    leaf (a ResNet-18 step's program is 135 fusions smaller, and XLA loads it 15 % faster: benchmarks/README.md)."""
+    flat = jnp.concatenate([jnp.ravel(x).astype(jnp.float32) for x in jax.tree.leaves(tree)])
+    return jnp.sqrt(jnp.sum(jnp.square(flat)))
 
 
 def train_step(params, state, opt_state, batch, *, optimizer, config: StepConfig, axis_name=None):
@@ -199,7 +202,7 @@ def train_step(params, state, opt_state, batch, *, optimizer, config: StepConfig
     metrics = _pmean(metrics, axis_name)
     updates, new_opt_state = optimizer.update(grads, opt_state, params)
     new_params = optax.apply_updates(params, updates)
-    grad_norm = _global_norm(grads)
+    grad_norm = global_norm(grads)
     finite = jnp.isfinite(metrics["loss"]) & jnp.isfinite(grad_norm)
     metrics = {**metrics, "grad_norm": grad_norm, "finite": finite.astype(jnp.float32)}
     return new_params, new_state, new_opt_state, metrics

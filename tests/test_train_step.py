@@ -437,3 +437,17 @@ def test_the_carry_and_batch_shapes_are_those_of_the_arrays_the_step_gets(frozen
         want = ts.device_batch(batch, 2)
         got = ts.device_batch_shapes(4, 24, views, 2)
         assert {k: (v.shape, v.dtype) for k, v in got.items()} == {k: (v.shape, v.dtype) for k, v in want.items()}
+
+
+def test_global_norm_is_the_norm_of_all_leaves_together():
+    """Against numpy in float64 over leaves of several shapes and dtypes (float32 reduction: rtol 1e-6)."""
+    rng = np.random.default_rng(7)
+    tree = {
+        "w": rng.normal(size=(3, 3, 8, 16)).astype(np.float32),
+        "b": [rng.normal(size=(16,)).astype(np.float32), np.float32(rng.normal())],
+        "h": jax.numpy.asarray(rng.normal(size=(5, 7)), jax.numpy.bfloat16),
+    }
+    want = np.sqrt(sum(np.sum(np.square(np.asarray(x, np.float64))) for x in jax.tree.leaves(tree)))
+    got = jax.jit(ts.global_norm)(tree)
+    assert got.dtype == np.float32
+    np.testing.assert_allclose(float(got), want, rtol=1e-6)
