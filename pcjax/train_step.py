@@ -97,6 +97,21 @@ def make_optimizer(*, lr: float, lr_feat: float, decay_step: int, weight_decay: 
     return optax.multi_transform(transforms, _subtree_labels)
 
 
+def initial_opt_state(optimizer: optax.GradientTransformation, params):
+    """optimizer.init(params) as numpy arrays, without compiling a program over every parameter (jit(init) cost
+    the demo's start 0.7-1.0 s: benchmarks/README.md). For optimisers whose initial state does not depend on the
+    parameters' values, as make_optimizer's and MoCo's (zeros for every moment, counts, rates): the tree and shapes
+    come from jax.eval_shape, each leaf's value from init over scalar stand-ins of the parameters, broadcast."""
+    shapes = jax.eval_shape(optimizer.init, params)
+    scalars = optimizer.init(jax.tree.map(lambda p: np.zeros((), p.dtype), params))
+
+    def fill(shape, value):
+        value = np.asarray(value, shape.dtype)
+        return np.full(shape.shape, value) if value.any() else np.zeros(shape.shape, shape.dtype)
+
+    return jax.tree.map(fill, shapes, scalars)
+
+
 def _subtree_labels(params):
     """Label every leaf with the name of its top-level subtree ("encoder" / "head")."""
     return {name: jax.tree.map(lambda _, n=name: n, subtree) for name, subtree in params.items()}

@@ -384,7 +384,7 @@ def setup(
         lr=config.lr, lr_feat=config.lr_feat, decay_step=decay_step, config=config.step_config()
     )
     p_step = exported or p_step
-    opt_state = jax.jit(optimizer.init)(params)  # one compiled program, not an eager zeros_like per leaf shape
+    opt_state = ts.initial_opt_state(optimizer, params)
 
     step, last_saved = 0, checkpoint.latest(config.run_folder) if resume else None
     if resume and last_saved is None:

@@ -9,7 +9,7 @@ import optax
 import pytest
 import torch
 
-from pcjax import model, onednn, pose
+from pcjax import moco, model, onednn, pose
 from pcjax import train_step as ts
 from pcjax.data import loader
 from reference.torch_models import random_head, random_resnet
@@ -451,3 +451,24 @@ def test_global_norm_is_the_norm_of_all_leaves_together():
     got = jax.jit(ts.global_norm)(tree)
     assert got.dtype == np.float32
     np.testing.assert_allclose(float(got), want, rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "optimizer",
+    [
+        ts.make_optimizer(lr=1e-3, lr_feat=5e-4, decay_step=37),
+        ts.make_optimizer(lr=2e-3, lr_feat=0.0, decay_step=ts.NEVER),
+        moco.sgd(0.03, steps_per_epoch=11, epochs=5),
+    ],
+    ids=["recipe", "frozen-encoder", "moco-sgd"],
+)
+def test_initial_opt_state_equals_the_optimisers_own_init(optimizer):
+    """The host-built state has optimizer.init's tree, shapes, dtypes and values (random, nonzero parameters)."""
+    params = jax.tree.map(np.asarray, model.init(jax.random.key(3), ARCH)[0])
+    got, want = ts.initial_opt_state(optimizer, params), jax.jit(optimizer.init)(params)
+    got_leaves, got_tree = jax.tree.flatten(got)
+    want_leaves, want_tree = jax.tree.flatten(want)
+    assert got_tree == want_tree
+    for a, b in zip(got_leaves, want_leaves, strict=True):
+        assert isinstance(a, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape
+        np.testing.assert_array_equal(a, np.asarray(b))

@@ -92,7 +92,7 @@ def setup(config: PretrainConfig, log: RunLog, resume: bool = False) -> Run:
     params, state = init(jax.random.key(config.seed), config.arch, dim=config.dim, queue_size=config.queue)
     p_step = moco.shared_pmap_step(config.momentum, config.wd, config.step_config())
     optimizer = moco.sgd(config.base_lr, per_epoch, config.epochs, momentum=config.momentum, weight_decay=config.wd)
-    opt_state = optimizer.init(params["encoder_q"])
+    opt_state = ts.initial_opt_state(optimizer, params["encoder_q"])
 
     step, last_saved = 0, checkpoint.latest(config.run_folder) if resume else None
     if resume and last_saved is None:
