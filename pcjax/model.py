@@ -5,6 +5,7 @@ Weights files are safetensors with flat dotted keys (`params.encoder.layer1.0.co
 `state.head.compress.1.running_mean`), arrays in JAX layout, and string metadata.
 """
 
+import functools
 import json
 
 import jax
@@ -172,7 +173,13 @@ def check_tree(have: dict, want: dict, source: str, exact_dtype: bool = True) ->
 
 
 def template(arch: str):
-    """(params, state) of `arch` as shape/dtype structs, without computing anything."""
+    """(params, state) of `arch` as shape/dtype structs, without computing anything: init traced once per process
+    and arch (ResNet-18: 0.1-0.3 s), every call a fresh tree of the same structs."""
+    return jax.tree.map(lambda leaf: leaf, _traced_template(arch))
+
+
+@functools.cache
+def _traced_template(arch: str):
     return jax.eval_shape(lambda: init(jax.random.key(0), arch))
 
 

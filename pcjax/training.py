@@ -359,16 +359,16 @@ def setup(
     devices = jax.local_devices()
     b = loader.local_batch(config.bs, process_count, len(devices))
     key = jax.random.key(config.seed)
-    params, state = initial_model(config, key, log)
     exported = None
     if len(devices) == 1 and process_count == 1:  # a program jax.export can keep, so later starts skip the trace
         exported = ts.exported_recipe_step(
             lr_feat=config.lr_feat, config=config.step_config(), folder=step_export.cache_folder()
         )
-        exported.load_in_background(  # a cached program loads while the data is read (pcjax.step_export)
-            ts.recipe_carry_shapes(params, state, lr_feat=config.lr_feat, devices=devices),
+        exported.load_in_background(  # a cached program loads while the model and data are read (pcjax.step_export)
+            ts.recipe_carry_shapes(*model.template(config.arch), lr_feat=config.lr_feat, devices=devices),
             ts.device_batch_shapes(b, config.image_size, pose_views(flip=config.flip, rot=config.rot), len(devices)),
         )
+    params, state = initial_model(config, key, log)
 
     entry, table_path, root, train_rows, val_groups, val_rows, order, left_out = _read_rows(config, log)
     data = data_fingerprint(train_rows, val_rows, root)

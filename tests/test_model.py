@@ -209,3 +209,13 @@ def test_load_casts_other_float_widths_to_float32(tmp_path, resnet18_flat):
     params, state = model.load(_weights_file(tmp_path / "half.safetensors", half))
     dtypes = {v.dtype for v in model.flatten({"p": params, "s": state}).values()}
     assert dtypes == {np.dtype("float32"), np.dtype("int32")}
+
+
+def test_template_is_init_traced_once_and_hands_out_fresh_trees():
+    """model.template: init's shapes and dtypes; a caller editing its tree leaves the next call's untouched."""
+    want = jax.eval_shape(lambda: model.init(jax.random.key(5), "resnet18"))
+    first = model.template("resnet18")
+    assert jax.tree.structure(first) == jax.tree.structure(want)
+    assert [(x.shape, x.dtype) for x in jax.tree.leaves(first)] == [(x.shape, x.dtype) for x in jax.tree.leaves(want)]
+    del first[0]["encoder"]["conv1"]
+    assert "conv1" in model.template("resnet18")[0]["encoder"]
