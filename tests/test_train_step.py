@@ -237,61 +237,60 @@ def test_float32_step_matches_torch_loss_and_gradient_norm():
     assert float(metrics["acc30"]) == pytest.approx(want_acc, abs=1e-6)
 
 
-def _reversed_batch(batch):
-    return {k: v[::-1] if k == "positive" else v[:, ::-1] for k, v in batch.items()}
-
-
-# At 32 px (SIZE) ResNet-18's layer4 maps are 1x1, and batch norm over a few of them makes the float32 gradient itself
-# 2-3 % off the float64 one (measured at B = 2 and 4: tests/test_step_export.py): whether two float32 programs then
-# agree to 1e-5 depends on which kernels compute those layers (head.fc_reg_ele.bias went to 1.1x its bound when the
-# small maps' convolutions changed paths, ac47fa0 and 0a87c83). At 64 px (2x2 maps) every tensor is within 0.45 of
-# its bound.
+# The two-device comparison runs in float64 (the losses stay float32), where it is a check of the logic alone:
+# measured, every tensor's gradient within 5.5e-9 of its largest component of the one-device one, and the loss within
+# 3.3e-8. In float32 the same comparison gave up to 3.1e-5 (head.fc_reg_inp.bias), with oneDNN's convolutions and
+# with XLA's alike: batch norm over the small maps of layer4 and over the head's 64 samples amplifies the rounding
+# of kernels that block a batch of 32 differently from one of 64, which no reordering of one batch shows (an earlier
+# bound of 4x the reversed-batch noise failed at 1.2x without oneDNN). A wrong collective moves some tensor's gradient
+# by far more, in both precisions (measured): PoseNCE keys of one device only, 1.6e-2 of its largest component;
+# batch-norm statistics of one device, 2.0. So: float64 to 1e-6 of each tensor's largest gradient component, and
+# float32, the default paths, to 1e-3.
 TWO_DEVICE_SIZE = 64
+TWO_DEVICE_RTOL = {"f64": 1e-6, "f32": 1e-3}
 
 
 @pytest.mark.slow
-def test_two_devices_take_the_one_device_step():
+@pytest.mark.parametrize("precision", ["f64", "f32"])
+def test_two_devices_take_the_one_device_step(precision):
     """pmap over 2 devices (global batch norm, gathered PoseNCE keys, pmean'd gradients) = 1 device, whole batch.
 
     Plain SGD with lr 1 makes the parameter change equal to the gradient, so parameters compare gradients (Adam
-    would hide them behind its sign-like first update). Tolerance per tensor: 1e-5 of its largest gradient
-    component, or 4x the float32 noise floor measured by the same one-device step on the batch in reverse order
-    (a pure reordering of the sums: 2-5e-5 here for some tensors, BN in train mode on 16 samples cancels a lot).
-    The head's Linear biases feeding batch norm have an analytic gradient of 0 (pure rounding noise) and are
-    left out. Metrics and BN statistics: 1e-5.
+    would hide them behind its sign-like first update). Tolerance per tensor: TWO_DEVICE_RTOL of its largest
+    gradient component. The head's Linear biases feeding batch norm have an analytic gradient of 0 (pure rounding
+    noise) and are left out. Metrics and batch-norm statistics: the same relative tolerance, at least 1e-5.
     """
     assert jax.local_device_count() >= 2, "conftest should give two CPU devices"
-    rng = np.random.default_rng(4)
-    _, _, params, state = torch_models(seed=5)
-    optimizer, config = optax.sgd(1.0), ts.StepConfig()
-    opt_state = optimizer.init(params)
-    batch = random_batch(rng, size=TWO_DEVICE_SIZE)
-    one = jax.jit(lambda p, s, o, b: ts.train_step(p, s, o, b, optimizer=optimizer, config=config))
-    want_params, want_state, _, want_metrics = jax.tree.map(np.asarray, one(params, state, opt_state, batch))
-    reordered_params = jax.tree.map(np.asarray, one(params, state, opt_state, _reversed_batch(batch))[0])
+    rtol = TWO_DEVICE_RTOL[precision]
+    with jax.enable_x64(precision == "f64"):
+        rng = np.random.default_rng(4)
+        _, _, params, state = torch_models(seed=5, dtype=torch.float64 if precision == "f64" else torch.float32)
+        optimizer, config = optax.sgd(1.0), ts.StepConfig(precision=precision)
+        opt_state = optimizer.init(params)
+        batch = random_batch(rng, size=TWO_DEVICE_SIZE)
+        one = jax.jit(lambda p, s, o, b: ts.train_step(p, s, o, b, optimizer=optimizer, config=config))
+        want_params, want_state, _, want_metrics = jax.tree.map(np.asarray, one(params, state, opt_state, batch))
 
-    loader_like = {name: batch["views"][k] for k, name in enumerate(("original", "flipped", "rotated"))}
-    loader_like.update(
-        {f"angles_{name}": batch["angles"][k] for k, name in enumerate(("original", "flipped", "rotated"))}
-    )
-    loader_like["positive"] = batch["positive"]
-    devices = jax.local_devices()[:2]
-    two = ts.pmap_train_step(optimizer, config)
-    got = two(*ts.replicate((params, state, opt_state), devices), ts.device_batch(loader_like, 2))
-    got_params, got_state, _, got_metrics = ts.unreplicate(got)
+        views = ("original", "flipped", "rotated")
+        loader_like = {name: batch["views"][k] for k, name in enumerate(views)}
+        loader_like.update({f"angles_{name}": batch["angles"][k] for k, name in enumerate(views)})
+        loader_like["positive"] = batch["positive"]
+        devices = jax.local_devices()[:2]
+        two = ts.pmap_train_step(optimizer, config)
+        got = two(*ts.replicate((params, state, opt_state), devices), ts.device_batch(loader_like, 2))
+        got_params, got_state, _, got_metrics = ts.unreplicate(got)
     for name in ("loss", "loss_angle", "loss_nce", "acc30", "grad_norm"):
-        np.testing.assert_allclose(got_metrics[name], want_metrics[name], rtol=1e-5, err_msg=name)
+        np.testing.assert_allclose(got_metrics[name], want_metrics[name], rtol=max(rtol, 1e-5), err_msg=name)
     start = model.flatten(jax.tree.map(np.asarray, params))
-    got_flat, want_flat, noise_flat = (model.flatten(t) for t in (got_params, want_params, reordered_params))
+    got_flat, want_flat = model.flatten(got_params), model.flatten(want_params)
     for key in start:
         if key in PRE_BN_BIASES:
             continue
         want_grad = start[key] - want_flat[key]
-        noise = np.max(np.abs(start[key] - noise_flat[key] - want_grad))
-        err = np.max(np.abs(start[key] - got_flat[key] - want_grad))
-        bound = max(1e-5 * np.max(np.abs(want_grad)), 4 * noise)
-        assert err <= bound, f"gradient of {key}: 2 devices differ by {err:.3g} > {bound:.3g} (noise {noise:.3g})"
-    assert_trees_close(got_state, want_state, rtol_scale=1e-5, what="state.")
+        err = np.max(np.abs(got_flat[key] - want_flat[key]))
+        bound = rtol * np.max(np.abs(want_grad))
+        assert err <= bound, f"gradient of {key}: 2 devices differ by {err:.3g} > {bound:.3g} ({precision})"
+    assert_trees_close(got_state, want_state, rtol_scale=max(rtol, 1e-5), what="state.")
 
 
 @pytest.mark.slow
