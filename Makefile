@@ -14,7 +14,7 @@ $(VENV)/.dev: $(VENV)/.base
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $@
 
-.PHONY: demo test test-fast test-explore lint bench
+.PHONY: demo test test-without-onednn test-fast test-explore lint bench
 demo: $(VENV)/.base
 	$(PY) train.py --demo --overwrite
 
@@ -28,6 +28,10 @@ lint: $(VENV)/.dev
 test: lint
 	$(PY) -c "from pcjax import onednn; print('oneDNN:', onednn.status()['version'] or onednn.status()['reason'])"
 	HYPOTHESIS_PROFILE=ci $(PYTEST)
+
+# the suite on XLA's kernels alone, as where oneDNN is not installed (CI runs `make test`, with oneDNN)
+test-without-onednn: $(VENV)/.dev
+	PCJAX_ONEDNN=0 HYPOTHESIS_PROFILE=ci $(PYTEST)
 
 # the edit-test loop: no lint, no tests marked slow
 test-fast: $(VENV)/.dev
