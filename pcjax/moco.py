@@ -30,7 +30,7 @@ import numpy as np
 import optax
 
 from pcjax import model, nn
-from pcjax.train_step import global_norm
+from pcjax.train_step import global_norm, pmean
 
 AXIS = "batch"
 # Defaults of MoCo v2 (Chen et al. 2020; the official main_moco.py flags --mlp --aug-plus --cos --moco-t 0.2)
@@ -269,10 +269,6 @@ def loss_fn(q_params, k_params, state, batch, key, config: StepConfig = StepConf
     return _cross_entropy_at_0(logits), (q_state, k_state, keys, logits)
 
 
-def _pmean(tree, axis_name):
-    return tree if axis_name is None else jax.lax.pmean(tree, axis_name)
-
-
 def _from_first_device(tree, axis_name):
     return tree if axis_name is None else jax.tree.map(lambda x: jax.lax.all_gather(x, axis_name)[0], tree)
 
@@ -286,13 +282,13 @@ def train_step(params, state, opt_state, batch, key, *, optimizer, config: StepC
     (loss, (q_state, k_state, keys, logits)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
         params["encoder_q"], k_params, state, batch, key, config, axis_name
     )
-    grads = _pmean(grads, axis_name)
+    grads = pmean(grads, axis_name)
     updates, new_opt_state = optimizer.update(grads, opt_state, params["encoder_q"])
     q_params = optax.apply_updates(params["encoder_q"], updates)
     queue, ptr = enqueue(state["queue"], state["queue_ptr"], _gather(keys, axis_name))
     bn = _from_first_device({"encoder_q": q_state, "encoder_k": k_state}, axis_name)
     top5 = jax.lax.top_k(logits, min(5, logits.shape[1]))[1]
-    metrics = _pmean(
+    metrics = pmean(
         {
             "loss": loss,
             "acc1": 100.0 * jnp.mean((top5[:, 0] == 0).astype(jnp.float32)),

@@ -183,7 +183,8 @@ def loss_fn(params, state, batch, config: StepConfig, axis_name=None):
     return loss, (_restore_dtypes(new_state, state), metrics)
 
 
-def _pmean(tree, axis_name):
+def pmean(tree, axis_name):
+    """The mean of tree over the devices of `axis_name` (None: tree itself, outside pmap)."""
     return tree if axis_name is None else jax.lax.pmean(tree, axis_name)
 
 
@@ -208,13 +209,13 @@ def train_step(params, state, opt_state, batch, *, optimizer, config: StepConfig
             return loss_fn({**params, "head": head}, state, batch, config, axis_name)
 
         (_, (new_state, metrics)), head_grads = jax.value_and_grad(head_loss, has_aux=True)(params["head"])
-        grads = {**jax.tree.map(jnp.zeros_like, params), "head": _pmean(head_grads, axis_name)}
+        grads = {**jax.tree.map(jnp.zeros_like, params), "head": pmean(head_grads, axis_name)}
     else:
         (_, (new_state, metrics)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
             params, state, batch, config, axis_name
         )
-        grads = _pmean(grads, axis_name)
-    metrics = _pmean(metrics, axis_name)
+        grads = pmean(grads, axis_name)
+    metrics = pmean(metrics, axis_name)
     updates, new_opt_state = optimizer.update(grads, opt_state, params)
     new_params = optax.apply_updates(params, updates)
     grad_norm = global_norm(grads)
