@@ -471,3 +471,57 @@ def test_initial_opt_state_equals_the_optimisers_own_init(optimizer):
     for a, b in zip(got_leaves, want_leaves, strict=True):
         assert isinstance(a, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape
         np.testing.assert_array_equal(a, np.asarray(b))
+
+
+@pytest.mark.parametrize("lr_feat", [5e-4, 0.0], ids=["trained", "frozen-encoder"])
+def test_flat_moments_update_like_moments_per_array(lr_feat):
+    """make_optimizer's flat moments (what the step carries) against one moment array per parameter array (the
+    checkpoints' layout): three updates of random gradients, jitted, give the same parameters (to 1e-6 of each
+    array's largest entry: XLA fuses the two programs' float32 arithmetic differently; measured 2.2e-7), and each
+    state, relaid out (`relaid_out`), is the other's."""
+    params = jax.tree.map(np.asarray, model.init(jax.random.key(4), ARCH)[0])
+    flat, per_array = (ts.make_optimizer(lr=1e-3, lr_feat=lr_feat, decay_step=2, flat=f) for f in (True, False))
+
+    def run(optimizer):
+        p, s = params, ts.initial_opt_state(optimizer, params)
+        for step in range(3):
+            grads = jax.tree.map(lambda x, k=step: np.random.default_rng(k).normal(size=x.shape).astype(x.dtype), p)
+            updates, s = jax.jit(optimizer.update)(grads, s, p)
+            p = optax.apply_updates(p, updates)
+        return jax.tree.map(np.asarray, p), jax.tree.map(np.asarray, s)
+
+    (p_flat, s_flat), (p_per, s_per) = run(flat), run(per_array)
+    for a, b in zip(jax.tree.leaves(p_flat), jax.tree.leaves(p_per), strict=True):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-6 * max(np.abs(b).max(), 1e-30))
+    as_per_array = ts.relaid_out(s_flat, ts.checkpoint_opt_shapes(params, lr_feat=lr_feat))
+    assert jax.tree.structure(as_per_array) == jax.tree.structure(s_per)
+    for a, b in zip(jax.tree.leaves(as_per_array), jax.tree.leaves(s_per), strict=True):
+        assert a.dtype == b.dtype and a.shape == b.shape
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-12)
+    back = ts.relaid_out(as_per_array, s_flat)
+    assert jax.tree.structure(back) == jax.tree.structure(s_flat)
+    for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(s_flat), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_relaid_out_moves_values_in_leaf_order_and_names_mismatches():
+    """Against a hand-written layout: two arrays raveled into one vector and back; sizes or dtypes that do not
+    line up are a ValueError, never a silent reshape."""
+    rng = np.random.default_rng(12)
+    per_array = {
+        "count": np.int32(3),
+        "mu": [rng.normal(size=(2, 3)).astype(np.float32), rng.normal(size=4).astype(np.float32)],
+    }
+    flat = {"count": np.int32(3), "mu": np.concatenate([per_array["mu"][0].ravel(), per_array["mu"][1]])}
+    got = ts.relaid_out(per_array, flat)
+    np.testing.assert_array_equal(got["mu"], flat["mu"])
+    assert got["count"].shape == () and got["count"].dtype == np.int32 and int(got["count"]) == 3
+    again = ts.relaid_out(got, per_array)
+    for a, b in zip(jax.tree.leaves(again), jax.tree.leaves(per_array), strict=True):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="left over"):
+        ts.relaid_out(per_array, {"count": np.int32(0), "mu": np.zeros(9, np.float32)})
+    with pytest.raises(ValueError, match="end before"):
+        ts.relaid_out(per_array, {"count": np.int32(0), "mu": np.zeros(11, np.float32)})
+    with pytest.raises(ValueError, match="is float64"):
+        ts.relaid_out(per_array, {"count": np.int32(0), "mu": np.zeros(10, np.float64)})
