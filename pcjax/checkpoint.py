@@ -39,8 +39,7 @@ def flatten_opt_state(opt_state) -> dict:
 
 
 def unflatten_opt_state(flat: dict, template, source: str = "checkpoint"):
-    """Rebuild an optax state shaped like `template` (e.g. optimizer.init(params), or its jax.eval_shape) from
-    flatten_opt_state output."""
+    """Rebuild an optax state shaped like `template` (e.g. optimizer.init(params)) from flatten_opt_state output."""
     paths_leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
     leaves = []
     for path, ref in paths_leaves:
@@ -49,11 +48,11 @@ def unflatten_opt_state(flat: dict, template, source: str = "checkpoint"):
             raise ValueError(
                 f"{source}: optimiser state entry {key!r} missing (was the optimiser configured differently?)"
             )
-        value, dtype = flat[key], np.dtype(ref.dtype) if hasattr(ref, "dtype") else np.asarray(ref).dtype
-        if value.shape != np.shape(ref) or value.dtype != dtype:
+        value = flat[key]
+        if value.shape != np.shape(ref) or value.dtype != np.asarray(ref).dtype:
             raise ValueError(
                 f"{source}: optimiser state entry {key!r} is {value.dtype}{list(value.shape)}, "
-                f"expected {dtype}{list(np.shape(ref))}"
+                f"expected {np.asarray(ref).dtype}{list(np.shape(ref))}"
             )
         leaves.append(value)
     extra = sorted(set(k for k in flat if k.startswith("opt")) - {_opt_key(p) for p, _ in paths_leaves})

@@ -12,7 +12,6 @@ convention), "positive" (b, S, S, 3). `device_batch` builds them from a loader b
 """
 
 import functools
-import math
 from typing import NamedTuple
 
 import jax
@@ -74,67 +73,28 @@ def scale_by_step_lr(base_lr: float, decay_step: int) -> optax.GradientTransform
     return optax.GradientTransformation(init, update)
 
 
-def adam_l2(base_lr: float, decay_step: int, *, weight_decay=5e-4, b1=0.9, b2=0.999, eps=1e-8, flat: bool = True):
+def adam_l2(base_lr: float, decay_step: int, *, weight_decay=5e-4, b1=0.9, b2=0.999, eps=1e-8):
     """torch.optim.Adam(lr, betas=(b1, b2), eps, weight_decay) with the step schedule of `step_lr`.
 
     torch adds weight_decay·param to the gradient before the moment estimates (L2, not AdamW), then
     param -= lr · m̂ / (√v̂ + eps) with bias-corrected moments.
-
-    flat: the moments are one vector over all the parameters it updates (optax.flatten), so that the step's program
-    has one elementwise pass for them, not three per parameter array (XLA loads the program faster:
-    benchmarks/README.md); False: one moment array per parameter array, the layout checkpoints keep
-    (`checkpoint_opt_shapes`). Both compute the same values.
     """
-    decay, adam = optax.add_decayed_weights(weight_decay), optax.scale_by_adam(b1=b1, b2=b2, eps=eps)
-    lr = scale_by_step_lr(base_lr, decay_step)
-    return optax.chain(optax.flatten(optax.chain(decay, adam)), lr) if flat else optax.chain(decay, adam, lr)
+    return optax.chain(
+        optax.add_decayed_weights(weight_decay),
+        optax.scale_by_adam(b1=b1, b2=b2, eps=eps),
+        scale_by_step_lr(base_lr, decay_step),
+    )
 
 
-def make_optimizer(*, lr: float, lr_feat: float, decay_step: int, weight_decay: float = 5e-4, flat: bool = True):
+def make_optimizer(*, lr: float, lr_feat: float, decay_step: int, weight_decay: float = 5e-4):
     """Separate Adam-L2 for params["head"] (lr) and params["encoder"] (lr_feat; 0 freezes it: no update, no decay).
 
     decay_step: the update index from which both learning rates are divided by 10. The rates and decay_step are
     state (optimizer.init puts them there); only "frozen or not" and weight_decay shape the update function.
-    flat: each group's moments as one vector (what the step carries) or per parameter array (what checkpoints
-    keep): adam_l2.
     """
-    adam = functools.partial(adam_l2, decay_step=decay_step, weight_decay=weight_decay, flat=flat)
-    encoder = optax.set_to_zero() if lr_feat == 0 else adam(lr_feat)
-    return optax.multi_transform({"encoder": encoder, "head": adam(lr)}, _subtree_labels)
-
-
-def checkpoint_opt_shapes(params, *, lr_feat: float, weight_decay: float = 5e-4):
-    """jax.ShapeDtypeStruct tree of make_optimizer's state in the layout checkpoints keep (flat=False: Adam's
-    moments per parameter array, as in checkpoints written before the step carried them flat). `relaid_out`
-    moves a state between the two layouts."""
-    optimizer = make_optimizer(lr=1.0, lr_feat=lr_feat, decay_step=0, weight_decay=weight_decay, flat=False)
-    return jax.eval_shape(optimizer.init, params)
-
-
-def relaid_out(tree, like):
-    """The values of tree's leaves, in leaf order, as a tree shaped like `like` (arrays or ShapeDtypeStructs), as
-    numpy: for two layouts of one optimiser state that hold the same numbers in the same order, such as
-    make_optimizer's flat and per-array moments (a flat vector is its group's parameter arrays raveled and
-    concatenated in leaf order, as optax.flatten does). ValueError where the sizes or dtypes do not line up."""
-    source = [np.ravel(np.asarray(x)) for x in jax.tree.leaves(tree)]
-    targets, treedef = jax.tree.flatten(like)
-    out, i, rest = [], 0, None
-    for target in targets:
-        size, parts = math.prod(target.shape), []
-        while size > sum(p.size for p in parts):
-            if rest is None or rest.size == 0:
-                if i == len(source):
-                    raise ValueError(f"optimiser state: {len(source)} leaves end before {treedef}'s leaf {len(out)}")
-                rest, i = source[i], i + 1
-            take = size - sum(p.size for p in parts)
-            parts.append(rest[:take])
-            rest = rest[take:]
-        if any(p.dtype != target.dtype for p in parts):
-            raise ValueError(f"optimiser state: leaf {len(out)} is {target.dtype}, the values are {parts[0].dtype}")
-        out.append(np.concatenate(parts).reshape(target.shape) if parts else np.zeros(target.shape, target.dtype))
-    if i < len(source) or (rest is not None and rest.size):
-        raise ValueError(f"optimiser state: values left over after {treedef}'s {len(targets)} leaves")
-    return jax.tree.unflatten(treedef, out)
+    encoder = optax.set_to_zero() if lr_feat == 0 else adam_l2(lr_feat, decay_step, weight_decay=weight_decay)
+    transforms = {"encoder": encoder, "head": adam_l2(lr, decay_step, weight_decay=weight_decay)}
+    return optax.multi_transform(transforms, _subtree_labels)
 
 
 def initial_opt_state(optimizer: optax.GradientTransformation, params):

@@ -395,9 +395,7 @@ def setup(
         check_resumable(meta, config, per_epoch, last_saved)
         for note in check_same_data(meta, data, last_saved, anyway=resume_anyway):
             log.info(f"note: {note}")
-        saved_layout = ts.checkpoint_opt_shapes(params, lr_feat=config.lr_feat)
-        params, state, saved_opt, meta = checkpoint.load(last_saved, saved_layout, like=(params, state))
-        opt_state = ts.relaid_out(saved_opt, opt_state)
+        params, state, opt_state, meta = checkpoint.load(last_saved, opt_state, like=(params, state))
         step = int(meta["step"])
         log.truncate_after(step)
         log.info(f"resumed {last_saved}: step {step} (epoch {step // per_epoch + 1}, batch {step % per_epoch})")
@@ -566,10 +564,7 @@ def save(run: Setup, state: State) -> State:
         "config": run.config.as_dict(),
         "data": run.data,
     }
-    saved_layout = ts.checkpoint_opt_shapes(host_params, lr_feat=run.config.lr_feat)  # moments per array
-    path = checkpoint.save(
-        run.out, params=host_params, state=host_state, opt_state=ts.relaid_out(host_opt, saved_layout), meta=meta
-    )
+    path = checkpoint.save(run.out, params=host_params, state=host_state, opt_state=host_opt, meta=meta)
     return dataclasses.replace(state, last_saved=path)
 
 

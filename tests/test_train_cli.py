@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 
 from pcjax import checkpoint, datasets, evaluation, model, training
-from pcjax import train_step as ts
 from pcjax.data import synthetic
 from pcjax.runlog import RunLog
 from tests.support.cli_runs import REPO, launch, records, subprocess_env
@@ -101,19 +100,6 @@ def test_killed_run_resumes_to_the_same_parameters(dataset, env, reference_run, 
     assert [r["step"] for r in steps] == list(range(1, TOTAL_STEPS + 1))
     assert [r["loss"] for r in steps] == [r["loss"] for r in step_records(reference_out)]
     assert len(os.listdir(checkpoint.checkpoint_dir(tmp_path / "run"))) == 2  # the newest two
-
-
-def test_checkpoints_keep_adam_moments_per_parameter_array(reference_run):
-    """The step carries each group's moments as one flat vector; its checkpoints hold one entry per parameter array,
-    the layout of checkpoints written before that, and read back into exactly that layout (no entry missing or
-    left over), with the moments of a trained run (nonzero)."""
-    path = checkpoint.latest(reference_run[0])
-    params, _, _, meta = checkpoint.load(path)
-    layout = ts.checkpoint_opt_shapes(params, lr_feat=meta["config"]["lr_feat"])
-    _, _, opt_state, _ = checkpoint.load(path, layout)
-    moments = [x for x in jax.tree.leaves(opt_state) if x.ndim > 0]
-    assert len(moments) == 2 * len(jax.tree.leaves(params))  # mu and nu of each encoder and head array
-    assert all(np.any(x != 0) for x in moments)
 
 
 @pytest.mark.slow
