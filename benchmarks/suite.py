@@ -10,7 +10,8 @@ and the ratio pcjax/PyTorch in throughput (> 1: pcjax faster) as the median of t
 their min-max. Compile time (cold: an empty persistent-cache folder; warm: the same folder again) and peak RSS
 run in fresh interpreters (benchmarks/probe.py). --quick: the paper-size train step at B = 2, inference at B = 8,
 the MoCo v2 pretraining step at B = 2 (ResNet-50, 224 px, K = 65536) and the warm compile (under 3 minutes on 2
-cores once the cache is warm, about two cold compiles more the first time); the full run adds B = 8, inference at
+cores once the cache is warm, about two cold compiles more the first time), with bf16 rows only where the CPU has
+native bfloat16 instructions (`quick_bf16_rows`); the full run adds B = 8, inference at
 B = 32, the small-size extras, bf16 rows, the MoCo v2 step at B = 8, cold compile, peak RSS and the loader and
 convert benchmarks. --only: the train or the inference figure at one batch with its float32 variants (torch eager,
 channels_last; inference also `jit.freeze`), for CPUs without a bf16 instruction set, where torch's emulated bf16
@@ -284,6 +285,21 @@ def other_benchmarks(quick: bool) -> dict:
     return out
 
 
+def quick_bf16_rows(status: dict) -> bool:
+    """Whether the quick run times bf16 rows: only where the CPU has native bfloat16 instructions (status:
+    pcjax.onednn.status(), its "bf16_isa"). Elsewhere both sides emulate bfloat16, torch's autocast step took 8x its
+    float32 time (benchmarks/README.md, "A fourth CPU") and is no one's fastest setting, and its rows alone would
+    take most of the quick run; it says so. The full run keeps them."""
+    if status.get("bf16_isa"):
+        return True
+    print(
+        "bf16 rows left out of the quick run: no native bfloat16 instructions on this CPU (AMX-BF16, AVX512-BF16), "
+        "where torch's autocast step takes several times its float32 time; the full run keeps them",
+        flush=True,
+    )
+    return False
+
+
 def onednn_line(status: dict) -> str:
     """ "float32 convolutions through oneDNN 2.6.3, ..." (and where bfloat16 ones run) or why not
     (pcjax.onednn.status())."""
@@ -381,8 +397,9 @@ def main(argv=None) -> int:
     elif args.only == "inference":
         figs.append(inference_figure("resnet50", 224, args.batch, reps, bf16=False))
     elif args.quick:
-        figs.append(train_figure("resnet50", 224, 2, reps, extras=True))
-        figs.append(inference_figure("resnet50", 224, 8, reps))
+        bf16 = report["bf16_rows"] = quick_bf16_rows(m["onednn"])
+        figs.append(train_figure("resnet50", 224, 2, reps, extras=True, bf16=bf16))
+        figs.append(inference_figure("resnet50", 224, 8, reps, bf16=bf16))
         figs.append(moco_figure("resnet50", 224, 2, 65536, reps))
         figs.append(compile_figure("resnet50", 224, 2, cold=False))
     else:

@@ -117,18 +117,10 @@ def test_workloads_time_each_framework_on_the_same_weights_at_a_tiny_size():
         assert rows["pcjax"]["ratio"] == pytest.approx(rows[reference]["pcjax_ratio"])  # one pairing, two views
 
 
-@pytest.mark.parametrize("only, rows", [
-    ("train", {"pcjax", "torch eager", "torch channels_last"}),
-    ("inference", {"pcjax", "torch eager", "torch channels_last", "torch jit.freeze"}),
-])  # fmt: skip
-def test_only_runs_one_figure_at_the_given_batch_with_its_float32_rows(only, rows, monkeypatch, tmp_path):
-    """--only builds one figure at --batch from the workloads (faked here: the paper's size takes minutes), no
-    bf16 variant, and times and reports exactly those rows."""
-    import json
-
+def fake_workloads(monkeypatch, built):
+    """Replace the workloads that build steps (the paper's size takes minutes) by ones that record (arch, size,
+    batch, bf16) in `built` and return runs that do nothing."""
     from benchmarks import workloads
-
-    built = []
 
     def step(label):
         def build(arch, size, b, *args, **kwargs):
@@ -138,10 +130,56 @@ def test_only_runs_one_figure_at_the_given_batch_with_its_float32_rows(only, row
 
         return build
 
-    for name in ("jax_train_step", "jax_inference", "torch_train_step", "torch_inference"):
+    names = (
+        "jax_train_step",
+        "jax_inference",
+        "torch_train_step",
+        "torch_inference",
+        "jax_moco_step",
+        "torch_moco_step",
+    )
+    for name in names:
         monkeypatch.setattr(workloads, name, step(name))
     monkeypatch.setattr(workloads, "torch_models", lambda arch: ("encoder", "head"))
+    monkeypatch.setattr(workloads, "moco_models", lambda arch, queue: "module")
     monkeypatch.setattr(workloads, "jax_trees", lambda *models: ("params", "state"))
+
+
+@pytest.mark.parametrize("isa, bf16", [(None, False), ("amx_bf16", True)])
+def test_quick_run_times_bf16_rows_only_on_cpus_with_native_bf16(isa, bf16, monkeypatch, tmp_path, capsys):
+    """--quick: the train (B = 2) and inference (B = 8) figures keep their bf16 variants where onednn.status()
+    reports a bf16 ISA, and leave them out, saying so, where it reports none."""
+    import json
+
+    built = []
+    fake_workloads(monkeypatch, built)
+    real = suite.machine()
+    monkeypatch.setattr(suite, "machine", lambda: {**real, "onednn": {**real["onednn"], "bf16_isa": isa}})
+    monkeypatch.setattr(suite, "compile_figure", lambda *a, **k: {"figure": "compile"})
+    out = tmp_path / "report.json"
+    assert suite.main(["--quick", "--reps", "1", "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    train, inference = (f for f in report["figures"] if f["figure"] in ("train", "inference"))
+    names = {f["figure"]: {r["name"] for r in f["rows"]} for f in (train, inference)}
+    train_bf16 = {"pcjax bf16", "torch bf16 autocast", "torch bf16 channels_last"}
+    inference_bf16 = {"torch bf16 channels_last", "torch bf16 jit.freeze"}
+    assert (train_bf16 <= names["train"], inference_bf16 <= names["inference"]) == (bf16, bf16)
+    assert {"pcjax", "torch eager", "torch channels_last"} <= names["train"]
+    assert any(flag for *_, flag in built) == bf16 and report["bf16_rows"] == bf16
+    assert ("bf16 rows left out of the quick run" in capsys.readouterr().out) == (not bf16)
+
+
+@pytest.mark.parametrize("only, rows", [
+    ("train", {"pcjax", "torch eager", "torch channels_last"}),
+    ("inference", {"pcjax", "torch eager", "torch channels_last", "torch jit.freeze"}),
+])  # fmt: skip
+def test_only_runs_one_figure_at_the_given_batch_with_its_float32_rows(only, rows, monkeypatch, tmp_path):
+    """--only builds one figure at --batch from the workloads (faked here: the paper's size takes minutes), no
+    bf16 variant, and times and reports exactly those rows."""
+    import json
+
+    built = []
+    fake_workloads(monkeypatch, built)
     out = tmp_path / "report.json"
     assert suite.main(["--only", only, "--batch", "3", "--reps", "1", "--json", str(out)]) == 0
     assert set(built) == {("resnet50", 224, 3, False)} and len(built) == len(rows)
