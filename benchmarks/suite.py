@@ -84,13 +84,16 @@ def steady_blocks(runs: dict, reps: int, steps: int = 3) -> dict:
 
 def best_against_best(rows: list) -> dict:
     """pcjax's fastest row against PyTorch's fastest row (by median throughput): {"pcjax", "torch": row names,
-    "ratio": pcjax throughput / torch throughput}."""
+    "ratio", "ratio_min", "ratio_max": pcjax's throughput over torch's as the median (min, max) of the per-repetition
+    ratios of the two rows' times, as every other ratio of the table}."""
 
     def fastest(of_pcjax: bool) -> dict:
         return max((r for r in rows if r["name"].startswith("pcjax") == of_pcjax), key=lambda r: r["throughput"])
 
     pcjax, torch = fastest(True), fastest(False)
-    return {"pcjax": pcjax["name"], "torch": torch["name"], "ratio": pcjax["throughput"] / torch["throughput"]}
+    paired = [t / p for p, t in zip(pcjax["times_s"], torch["times_s"], strict=True)]
+    return {"pcjax": pcjax["name"], "torch": torch["name"], "ratio": statistics.median(paired),
+            "ratio_min": min(paired), "ratio_max": max(paired)}  # fmt: skip
 
 
 def summarise(times: dict, items: int, reference: str, unit: str) -> list:
@@ -182,7 +185,8 @@ def timed_rows(runs: dict, reps: int, items: int, unit: str, title: str) -> dict
     _print_rows(f"{title}, steady blocks (1 untimed + 3 timed steps per switch)", steady_rows, load_before)
     best, best_steady = best_against_best(rows), best_against_best(steady_rows)
     for label, b in (("alternating", best), ("steady", best_steady)):
-        print(f"  best against best ({label}): {b['pcjax']} / {b['torch']} = {b['ratio']:.2f}")
+        spread = f"{b['ratio_min']:.2f}-{b['ratio_max']:.2f}"
+        print(f"  best against best ({label}): {b['pcjax']} / {b['torch']} = {b['ratio']:.2f} ({spread})")
     return {"rows": rows, "steady_rows": steady_rows, "best": best, "best_steady": best_steady,
             "load_before": load_before, "load_after": os.getloadavg()[0]}  # fmt: skip
 
@@ -352,7 +356,8 @@ def markdown(report: dict) -> str:
                     lines.append(
                         f"| {what} {fig['arch']} {fig['size']} px B={fig['batch']}: best against best, {label}: "
                         f"{best['pcjax']} vs {best['torch']} | {steady[best['pcjax']]['throughput']:.2f} {unit} | "
-                        f"{steady[best['torch']]['throughput']:.2f} | {best['ratio']:.2f} |"
+                        f"{steady[best['torch']]['throughput']:.2f} | {best['ratio']:.2f} "
+                        f"({best['ratio_min']:.2f}-{best['ratio_max']:.2f}) |"
                     )
         elif fig["figure"] == "compile":
             for kind in ("cold", "warm"):

@@ -22,10 +22,15 @@ def test_steady_blocks_take_an_untimed_step_after_each_switch_then_timed_ones():
     assert {name: len(ts) for name, ts in times.items()} == {"a": 2, "b": 2}
 
 
-def test_best_against_best_compares_each_sides_fastest_row():
-    speeds = {"pcjax": 2.0, "pcjax bf16": 3.0, "torch eager": 1.0, "torch bf16 channels_last": 4.0}
-    rows = [{"name": name, "throughput": value} for name, value in speeds.items()]
-    assert suite.best_against_best(rows) == {"pcjax": "pcjax bf16", "torch": "torch bf16 channels_last", "ratio": 0.75}
+def test_best_against_best_pairs_the_repetitions_of_each_sides_fastest_row():
+    """The fastest row of each side by median throughput; their ratio the median of the per-repetition ratios
+    (here 1.0, 1.75 and 0.8: 1.0), not the ratio of the medians (6 / 5 = 1.2), as every other ratio."""
+    times = {"pcjax": [8.0, 8.0, 8.0], "pcjax bf16": [6.0, 4.0, 5.0], "torch eager": [9.0, 9.0, 9.0],
+             "torch bf16 channels_last": [6.0, 7.0, 4.0]}  # fmt: skip
+    rows = suite.summarise(times, items=4, reference="torch eager", unit="img/s")
+    assert suite.best_against_best(rows) == {
+        "pcjax": "pcjax bf16", "torch": "torch bf16 channels_last", "ratio": 1.0, "ratio_min": 0.8, "ratio_max": 1.75
+    }  # fmt: skip
 
 
 def test_summarise_pairs_each_repetition_with_the_reference():
@@ -55,9 +60,9 @@ def test_markdown_table_has_a_row_per_torch_variant_with_pcjax_over_torch():
     lines = [line for line in table.splitlines() if line.startswith("| train step")]
     assert len(lines) == 4
     eager, channels_last, best, best_steady = lines
-    # pcjax 8 / 1.1 s = 7.27 against torch channels_last 8 / 1.0 s = 8.00
+    # pcjax 8 / 1.1 s = 7.27 against torch channels_last 8 / 1.0 s = 8.00; the ratio paired as channels_last's row
     assert best.endswith("best against best, single steps alternating: pcjax vs torch channels_last | "
-                         "7.27 originals/s | 8.00 | 0.91 |")  # fmt: skip
+                         "7.27 originals/s | 8.00 | 0.92 (0.82-1.00) |")  # fmt: skip
     assert "best against best, steady blocks" in best_steady
     # paired per repetition: eager 1.5/1.0, 1.5/1.2, 1.6/1.1; channels_last 1.0/1.0, 1.1/1.2, 0.9/1.1
     assert eager.endswith(": torch eager | 7.27 originals/s | 5.33 | 1.45 (1.25-1.50) |")
