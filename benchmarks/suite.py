@@ -5,17 +5,18 @@
 
 For every figure both implementations are built on the same weights and inputs (benchmarks/workloads.py), warmed
 up, then timed in alternating repetitions (pcjax, PyTorch, PyTorch variant, ..., rotating who goes first), so that
-both see the same machine conditions. Reported per row: the median time, the spread (min-max over repetitions)
-and the ratio pcjax/PyTorch in throughput (> 1: pcjax faster) as the median of the per-repetition ratios, with
-their min-max. Compile time (cold: an empty persistent-cache folder; warm: the same folder again) and peak RSS
-run in fresh interpreters (benchmarks/probe.py). --quick: the paper-size train step at B = 2, inference at B = 8,
-the MoCo v2 pretraining step at B = 2 (ResNet-50, 224 px, K = 65536) and the warm compile (under 3 minutes on 2
-cores once the cache is warm, about two cold compiles more the first time), with bf16 rows only where the CPU has
-native bfloat16 instructions (`quick_bf16_rows`); the full run adds B = 8, inference at
-B = 32, the small-size extras, bf16 rows, the MoCo v2 step at B = 8, cold compile, peak RSS and the loader and
-convert benchmarks. --only: the train or the inference figure at one batch with its float32 variants (torch eager,
-channels_last; inference also `jit.freeze`), for CPUs without a bf16 instruction set, where torch's emulated bf16
-steps take minutes each at B = 8 and are no one's fastest setting (benchmarks/README.md, "A third CPU").
+both see the same machine conditions. Reported per row: the median time, the spread (min-max over repetitions) and
+the ratio pcjax/PyTorch in throughput (> 1: pcjax faster) as the median of the per-repetition ratios, with their
+min-max. Compile time (cold: an empty persistent-cache folder; warm: the same folder again) and peak RSS run in
+fresh interpreters (benchmarks/probe.py). --quick: the paper-size train step at B = 2, inference at B = 8, the MoCo
+v2 pretraining step at B = 2 (ResNet-50, 224 px, K = 65536) and the warm compile (3 minutes on 2 cores of the AMX
+Xeon once the cache is warm, 10 on the first-generation EPYC, about two cold compiles more the first time), with
+bf16 rows only where the CPU has native bfloat16 instructions (`quick_bf16_rows`); the full run adds B = 8,
+inference at B = 32, the small-size extras, bf16 rows, the MoCo v2 step at B = 8, cold compile, peak RSS and the
+loader and convert benchmarks. --only: the train or the inference figure at one batch with its float32 variants
+(torch eager, channels_last; inference also `jit.freeze`), for CPUs without a bf16 instruction set, where torch's
+emulated bf16 steps take minutes each at B = 8 and are no one's fastest setting (benchmarks/README.md, "A third
+CPU").
 
 Timings are only worth reading on a quiet machine: the load average is printed with every figure.
 """
@@ -382,7 +383,7 @@ def main(argv=None) -> int:
     from pcjax.cli import OneLineParser, int_at_least
 
     parser = OneLineParser(prog="python -m benchmarks", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true", help="the headline figures only (under 3 minutes warm)")
+    parser.add_argument("--quick", action="store_true", help="the headline figures only (3-10 minutes warm on 2 cores)")
     parser.add_argument("--json", help="write the full report (every repetition's time) to this file")
     parser.add_argument("--markdown", help="write the Markdown table to this file")
     parser.add_argument("--reps", type=int_at_least(1), help="timed repetitions per figure (default: 3 quick, 5 full)")
