@@ -83,6 +83,13 @@ def steady_blocks(runs: dict, reps: int, steps: int = 3) -> dict:
     return times
 
 
+def paired_ratio(own: list, other: list) -> tuple:
+    """(median, min, max) over repetitions of other's time / own's time: own's throughput over other's, each
+    repetition paired with the same repetition of the other row (the table's rule for every ratio)."""
+    ratios = [o / t for t, o in zip(own, other, strict=True)]
+    return statistics.median(ratios), min(ratios), max(ratios)
+
+
 def best_against_best(rows: list) -> dict:
     """pcjax's fastest row against PyTorch's fastest row (by median throughput): {"pcjax", "torch": row names,
     "ratio", "ratio_min", "ratio_max": pcjax's throughput over torch's as the median (min, max) of the per-repetition
@@ -92,9 +99,8 @@ def best_against_best(rows: list) -> dict:
         return max((r for r in rows if r["name"].startswith("pcjax") == of_pcjax), key=lambda r: r["throughput"])
 
     pcjax, torch = fastest(True), fastest(False)
-    paired = [t / p for p, t in zip(pcjax["times_s"], torch["times_s"], strict=True)]
-    return {"pcjax": pcjax["name"], "torch": torch["name"], "ratio": statistics.median(paired),
-            "ratio_min": min(paired), "ratio_max": max(paired)}  # fmt: skip
+    ratio, low, high = paired_ratio(pcjax["times_s"], torch["times_s"])
+    return {"pcjax": pcjax["name"], "torch": torch["name"], "ratio": ratio, "ratio_min": low, "ratio_max": high}
 
 
 def summarise(times: dict, items: int, reference: str, unit: str) -> list:
@@ -111,10 +117,8 @@ def summarise(times: dict, items: int, reference: str, unit: str) -> list:
             "times_s": ts,
         }
         if name != reference:
-            ratios = [ref / own for ref, own in zip(times[reference], ts, strict=True)]
             row["ratio_vs"] = reference
-            row["ratio"] = statistics.median(ratios)
-            row["ratio_min"], row["ratio_max"] = min(ratios), max(ratios)
+            row["ratio"], row["ratio_min"], row["ratio_max"] = paired_ratio(ts, times[reference])
         rows.append(row)
     return rows
 
@@ -124,9 +128,9 @@ def pcjax_ratios(rows: list, times: dict) -> list:
     its time / pcjax's time), "pcjax_ratio_min", "pcjax_ratio_max". Returns rows (changed in place)."""
     for row in rows:
         if not row["name"].startswith("pcjax"):
-            paired = [t / p for p, t in zip(times["pcjax"], times[row["name"]], strict=True)]
-            row["pcjax_ratio"], row["pcjax_ratio_min"], row["pcjax_ratio_max"] = (
-                statistics.median(paired), min(paired), max(paired))  # fmt: skip
+            row["pcjax_ratio"], row["pcjax_ratio_min"], row["pcjax_ratio_max"] = paired_ratio(
+                times["pcjax"], times[row["name"]]
+            )
     return rows
 
 
